@@ -1,0 +1,280 @@
+"""Write a deformed model as a new nerfstudio run directory.
+
+Layout of `<output_dir>/<experiment_name>/<method_name>/<timestamp>/`:
+
+    config.yml                          the source config, new paths/method (ns-viewer, ns-export read it)
+    nerfstudio_models/step-XXXXXXXXX.ckpt   same step as the source; Gaussians replaced; extra buffers
+    deform_report.json                  N, SH degree, step, sources, versions + the caller's report
+    dataparser_transforms.json          copied from the source run when it has one
+    data/                               only for runs made from a PLY: a small dataset of point renders
+    <extra files>                       e.g. cage_source.obj, cage_deformed.obj, previews
+
+The directory is assembled in a hidden temporary folder and renamed into place, so a failure leaves
+no run directory behind; the source run is only read. nerfstudio is imported inside `write_run`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cagegs_ns.io.atomic import atomic_directory
+from cagegs_ns.io.checkpoint import (
+    checkpoint_name,
+    find_latest_checkpoint,
+    fresh_checkpoint,
+    load_splatfacto_checkpoint,
+    write_splatfacto_checkpoint,
+)
+from cagegs_ns.types import Splats
+
+METHOD_NAMES = ("cagegs", "splatfacto")
+REPORT_NAME = "deform_report.json"
+STALE_BUFFER_PREFIXES = ("cage_",)
+"""Pipeline-state entries `_model.cage_*` of a source run (a previous deformation) are not copied."""
+_RESERVED = ("config.yml", "nerfstudio_models", REPORT_NAME, "dataparser_transforms.json", "data")
+
+
+def default_timestamp() -> str:
+    """A fresh run folder name in nerfstudio's format, `%Y-%m-%d_%H%M%S`."""
+    return datetime.datetime.now().strftime("%Y-%m-%d_%H%M%S")
+
+
+def package_versions() -> dict[str, str | None]:
+    """Versions of cagegs_ns, torch, nerfstudio, gsplat, numpy and Python."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import cagegs_ns
+
+    out: dict[str, str | None] = {"cagegs_ns": cagegs_ns.__version__, "torch": torch.__version__}
+    for pkg in ("nerfstudio", "gsplat", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = None
+    out["python"] = platform.python_version()
+    return out
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Tensor):
+        return (
+            obj.detach().cpu().tolist()
+            if obj.numel() <= 4096
+            else {"shape": list(obj.shape), "dtype": str(obj.dtype)}
+        )
+    if isinstance(obj, (Path, PurePosixPath)):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=str)
+    return str(obj)
+
+
+def report_json(report: dict[str, Any]) -> str:
+    """JSON text of a report dict; numpy values, tensors, paths and dataclasses are converted."""
+    return json.dumps(report, indent=2, default=_json_default, allow_nan=True) + "\n"
+
+
+def _check_name(what: str, value: str) -> None:
+    if not value or "/" in value or "\\" in value or value in (".", ".."):
+        raise ValueError(f"{what} must be a plain folder name, got {value!r}")
+
+
+def _check_extra_file_name(name: str) -> PurePosixPath:
+    p = PurePosixPath(name)
+    if not name or p.is_absolute() or ".." in p.parts or "\\" in name or str(p) in (".", ""):
+        raise ValueError(f"extra file name {name!r} must be a relative path inside the run directory")
+    if p.parts[0] in _RESERVED:
+        raise ValueError(f"extra file name {name!r} clashes with a file the run writer writes ({p.parts[0]})")
+    return p
+
+
+def _is_within(path: Path, folder: Path) -> bool:
+    try:
+        path.relative_to(folder)
+        return True
+    except ValueError:
+        return False
+
+
+def _model_config_cls(method_name: str) -> type:
+    if method_name == "cagegs":
+        from cagegs_ns.ns.method import CageGSModelConfig
+
+        return CageGSModelConfig
+    from nerfstudio.models.splatfacto import SplatfactoModelConfig
+
+    return SplatfactoModelConfig
+
+
+def _ply_only_source_config(data_dir: Path, sh_degree: int) -> Any:
+    """Stock splatfacto config for a run without a source run: data = the proxy dataset, identity frame."""
+    from nerfstudio.configs.method_configs import method_configs
+
+    cfg = copy.deepcopy(method_configs["splatfacto"])
+    cfg.data = data_dir
+    cfg.pipeline.datamanager.data = data_dir
+    dp = cfg.pipeline.datamanager.dataparser
+    dp.orientation_method = "none"
+    dp.center_method = "none"
+    dp.auto_scale_poses = False
+    cfg.pipeline.model.sh_degree = sh_degree
+    return cfg
+
+
+def write_run(
+    source_config: str | os.PathLike | None,
+    output_dir: str | os.PathLike,
+    experiment_name: str,
+    splats: Splats,
+    *,
+    method_name: str = "cagegs",
+    timestamp: str | None = None,
+    extra_buffers: dict[str, Tensor] | None = None,
+    files: dict[str, bytes | str] | None = None,
+    report: dict[str, Any] | None = None,
+    source_ckpt: dict[str, Any] | None = None,
+    interpolation: float | None = None,
+) -> Path:
+    """Write `splats` as a new nerfstudio run that ns-viewer / ns-export / eval_setup open.
+
+    With a source run, its config is copied (new output_dir, experiment_name, method_name, timestamp;
+    for "cagegs" the model config becomes `CageGSModelConfig` with the same field values) and its
+    latest checkpoint is copied with the Gaussians replaced (same step) and without the source's
+    `_model.cage_*` entries (those of a previous deformation). Without one (a PLY source),
+    the stock splatfacto config is used, with a small dataset of point renders of `splats` written
+    to `<run>/data` (nerfstudio needs a dataset to open a run) and a checkpoint at step 0.
+
+    Args:
+        source_config: the source run's config.yml, or None for a run made from a PLY.
+        output_dir: root of the output runs.
+        experiment_name: experiment folder name.
+        splats: the (deformed) N Gaussians; SH degree must equal the source model's.
+        method_name: "cagegs" (default; needs the cagegs plugin to open) or "splatfacto".
+        timestamp: run folder name (default: now, `%Y-%m-%d_%H%M%S`).
+        extra_buffers: name -> tensor stored as `_model.<name>` in the checkpoint.
+        files: extra files, relative name -> bytes or str, written into the run directory.
+        report: caller's report (stage timings, settings, metrics), merged into deform_report.json.
+        source_ckpt: the already loaded source checkpoint dict, to skip reading it again.
+        interpolation: the deformation λ the run was written at; stored in the model config's
+            `interpolation` field when it has one (CageGSModelConfig) and in the report.
+
+    Returns:
+        The new run's config.yml path.
+
+    Raises:
+        ValueError: if the run directory exists or would be inside the source run directory, for an
+            unknown method name, a bad extra file name, or an SH degree mismatch.
+    """
+    t0 = time.perf_counter()
+    if method_name not in METHOD_NAMES:
+        raise ValueError(f"method_name must be one of {METHOD_NAMES}, got {method_name!r}")
+    timestamp = timestamp or default_timestamp()
+    _check_name("experiment_name", experiment_name)
+    _check_name("timestamp", timestamp)
+    run_dir = (Path(output_dir).absolute() / experiment_name / method_name / timestamp).resolve()
+    extra = {_check_extra_file_name(k): v for k, v in (files or {}).items()}
+    for name, data in extra.items():
+        if not isinstance(data, (bytes, bytearray, str)):
+            raise ValueError(f"extra file {str(name)!r} must be bytes or str, got {type(data).__name__}")
+
+    src_run: Path | None = None
+    if source_config is not None:
+        source_config = Path(source_config).resolve()
+        src_run = source_config.parent
+        if _is_within(run_dir, src_run):
+            raise ValueError(
+                f"output run directory {run_dir} is inside the source run directory {src_run}; "
+                "choose an output_dir outside it (the source run is never written)"
+            )
+    if run_dir.exists():
+        raise ValueError(
+            f"output run directory {run_dir} already exists; choose another timestamp or experiment name"
+        )
+
+    from cagegs_ns.ns.config_io import dump_config, load_trainer_config, make_output_config
+
+    ckpt_path: Path | None = None
+    if source_config is not None:
+        src_cfg = load_trainer_config(source_config)
+        if source_ckpt is None:
+            ckpt_path = find_latest_checkpoint(source_config)
+            source_ckpt, _, _ = load_splatfacto_checkpoint(ckpt_path)
+    else:
+        src_cfg = _ply_only_source_config(run_dir / "data", splats.sh_degree)
+        if source_ckpt is None:
+            source_ckpt = fresh_checkpoint(splats, step=0)
+    cfg = make_output_config(
+        src_cfg,
+        Path(output_dir).absolute(),
+        experiment_name,
+        method_name,
+        timestamp,
+        _model_config_cls(method_name),
+    )
+    if interpolation is not None and hasattr(cfg.pipeline.model, "interpolation"):
+        cfg.pipeline.model.interpolation = float(interpolation)
+    model_sh = int(cfg.pipeline.model.sh_degree)
+    if model_sh != splats.sh_degree:
+        raise ValueError(
+            f"splats have SH degree {splats.sh_degree} but the source model config has sh_degree={model_sh}"
+        )
+    step = int(source_ckpt.get("step", 0))
+
+    with atomic_directory(run_dir) as tmp:
+        (tmp / "nerfstudio_models").mkdir()
+        write_splatfacto_checkpoint(
+            tmp / "nerfstudio_models" / checkpoint_name(step),
+            source_ckpt,
+            splats,
+            extra_buffers,
+            drop_prefixes=STALE_BUFFER_PREFIXES,
+        )
+        (tmp / "config.yml").write_text(dump_config(cfg), encoding="utf-8")
+        if src_run is not None and (src_run / "dataparser_transforms.json").is_file():
+            (tmp / "dataparser_transforms.json").write_bytes(
+                (src_run / "dataparser_transforms.json").read_bytes()
+            )
+        if source_config is None:
+            from cagegs_ns.example import write_views_dataset
+
+            write_views_dataset(tmp / "data", splats, n_views=8, size=128)
+        for name, data in extra.items():
+            target = tmp / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data.encode("utf-8") if isinstance(data, str) else bytes(data))
+        full_report: dict[str, Any] = {
+            "N": splats.num,
+            "sh_degree": splats.sh_degree,
+            "step": step,
+            "method_name": method_name,
+            "run_dir": str(run_dir),
+            "source_config": str(source_config) if source_config is not None else None,
+            "source_checkpoint": str(ckpt_path) if ckpt_path is not None else None,
+            "interpolation": interpolation,
+            "created": datetime.datetime.now().isoformat(timespec="seconds"),
+            "versions": package_versions(),
+        }
+        full_report.update(report or {})
+        timings = dict(full_report.get("timings") or {})
+        timings["write_run_s"] = time.perf_counter() - t0
+        full_report["timings"] = timings
+        (tmp / REPORT_NAME).write_text(report_json(full_report), encoding="utf-8")
+    return run_dir / "config.yml"

@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# GPU end to end (issue 6), for the device tool; not run by CI. Carry: .whl .gpudata
+#   1. installs the wheels of ../shared/wheels (copied to .whl), builds (or loads) gsplat,
+#   2. trains splatfacto on the lego Blender scene (.gpudata/lego),
+#   3. makes a target by a KNOWN cage deformation of the lego's Gaussians, and deforms the run:
+#      ours (exact J + SH), the paper's sampled J, position-only, learned cage, a real truck mesh,
+#   4. renders the same training cameras of each run with its own model (gsplat) into grids,
+#   5. times end to end, deformation stages, slider updates for 200k and 1M Gaussians.
+# Stages leave markers in /tmp, so calling it again on a still-warm machine continues.
+# Results go to $OUT (at most 8 files).
+cd "$(dirname "$0")/../.."
+T0=$(date +%s)
+LOG=$OUT/e2e_log.txt
+say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a $LOG; }
+if [ ! -d /tmp/site/nerfstudio ]; then source scripts/gpu/env.sh; else
+  export PYTHONPATH=/tmp/site:$PWD PATH=/tmp/site/bin:$PATH MAX_JOBS=16 PYTHONUNBUFFERED=1 TORCH_HOME=/tmp/torch_home
+  if [ -f /tmp/gsplat_prebuilt/gsplat_cuda.so ] && [ ! -f /tmp/site/gsplat/csrc.py ]; then source scripts/gpu/env.sh; fi
+fi
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a $LOG
+python3 -c "import torch, numpy; print('torch', torch.__version__, 'numpy', numpy.__version__)" | tee -a $LOG
+say "env ready"
+
+if [ ! -f /tmp/stage_gsplat.done ]; then
+  python3 -c "from gsplat.cuda._backend import _C; assert _C is not None; print('gsplat', _C)" 2>&1 | tail -3 | tee -a $LOG \
+    && touch /tmp/stage_gsplat.done
+  SO=$(find ~/.cache/torch_extensions -name gsplat_cuda.so 2>/dev/null | head -1)
+  if [ -n "$SO" ]; then cp "$SO" /tmp/g.so; strip --strip-debug /tmp/g.so 2>/dev/null; xz -T16 -6 -c /tmp/g.so > $OUT/gsplat_cuda.so.xz; fi
+  say "gsplat ready"
+fi
+
+RUNS=/tmp/runs
+SRC=$RUNS/lego/splatfacto/src/config.yml
+if [ ! -f /tmp/stage_train.done ]; then
+  ITERS=${ITERS:-4000}
+  ns-train splatfacto --output-dir $RUNS --experiment-name lego --timestamp src \
+    --max-num-iterations $ITERS --steps-per-save $ITERS --save-only-latest-checkpoint True \
+    --vis tensorboard --viewer.quit-on-train-completion True \
+    --steps-per-eval-all-images 1000000 --steps-per-eval-batch 1000000 --steps-per-eval-image 1000000 \
+    --pipeline.model.background-color white \
+    blender-data --data .gpudata/lego > /tmp/train.log 2>&1
+  tail -5 /tmp/train.log | tee -a $LOG
+  ls $RUNS/lego/splatfacto/src/nerfstudio_models/ | tee -a $LOG && touch /tmp/stage_train.done
+  say "trained"
+fi
+
+K=/tmp/known
+if [ ! -f /tmp/stage_deform.done ]; then
+  python3 scripts/gpu/known_target.py $SRC $K --up z --stretch 1.4 2>&1 | tee -a $LOG
+  D="ns-cage-deform --load-config $SRC --output-dir $RUNS --experiment-name lego"
+  MAN="--source-cage $K/known_source_cage.obj --deformed-cage $K/known_deformed_cage.obj"
+  $D $MAN --timestamp gt_ours 2>&1 | tail -4 | tee -a $LOG
+  $D $MAN --covariance keep --timestamp gt_pos 2>&1 | tail -2 | tee -a $LOG
+  $D $MAN --jacobian sampled --timestamp gt_sampled 2>&1 | tail -2 | tee -a $LOG
+  $D $MAN --mode bbox --timestamp gt_bbox 2>&1 | tail -2 | tee -a $LOG
+  $D --target $K/known_target.npy --timestamp learned 2>&1 | tail -4 | tee -a $LOG
+  $D --target .gpudata/meshes/libigl_truck_shrec09.obj --target-up y --source-up z --timestamp truck 2>&1 | tail -4 | tee -a $LOG
+  touch /tmp/stage_deform.done
+  say "deformed"
+fi
+
+C=$RUNS/lego/cagegs
+if [ ! -f /tmp/stage_render.done ]; then
+  python3 scripts/gpu/render_grid.py $OUT/grid_known_cage.png --cams 2 17 42 \
+    --run "source=$SRC" --run "position-only=$C/gt_pos/config.yml" --run "bbox scaling=$C/gt_bbox/config.yml" \
+    --run "paper (sampled J)=$C/gt_sampled/config.yml" --run "ours (exact J + SH)=$C/gt_ours/config.yml" \
+    --title "lego, known cage deformation (stretch 1.4 + bend + taper)" 2>&1 | tail -3 | tee -a $LOG
+  python3 scripts/gpu/render_grid.py $OUT/grid_learned.png --cams 2 42 \
+    --run "source=$SRC" --run "learned → known target=$C/learned/config.yml" --run "learned → truck mesh=$C/truck/config.yml" \
+    2>&1 | tail -3 | tee -a $LOG
+  python3 scripts/gpu/render_grid.py $OUT/lambda_strip.png --cams 17 \
+    --run "ours=$C/gt_ours/config.yml" --lambdas -0.25 0 0.25 0.5 0.75 1 1.25 2>&1 | tail -9 | tee -a $LOG
+  touch /tmp/stage_render.done
+  say "rendered"
+fi
+
+if [ ! -f /tmp/stage_bench.done ]; then
+  python3 benchmarks/bench_e2e.py --device cuda --config $SRC --target $K/known_target.npy --sampled 2>&1 | tail -4 | tee -a $LOG
+  python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --sampled \
+    --out benchmarks/results/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
+  python3 benchmarks/bench_deform.py --device cuda --n 200000 1000000 2>&1 | tail -12 | tee -a $LOG
+  python3 benchmarks/bench_slider.py --device cuda 2>&1 | tail -6 | tee -a $LOG
+  touch /tmp/stage_bench.done
+  say "benchmarked"
+fi
+
+# Reports of the runs and all result JSONs in one archive.
+mkdir -p /tmp/bundle/reports
+for r in $C/*/; do n=$(basename $r); cp $r/deform_report.json /tmp/bundle/reports/$n.json 2>/dev/null; cp $r/deform_report.png /tmp/bundle/reports/$n.png 2>/dev/null; done
+cp /tmp/train.log /tmp/bundle/ 2>/dev/null
+cp -r benchmarks/results /tmp/bundle/
+tar czf $OUT/results.tgz -C /tmp/bundle .
+say "done"

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One-time set-up on a fresh machine: a virtual environment with cagegs_ns, nerfstudio 1.1.5 and
+# gsplat, the system library open3d needs (for ns-export), and an offline AlexNet stub so
+# splatfacto's LPIPS metric can be built without internet. Safe to run again.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${CAGEGS_VENV:-.venv}
+PY=${PYTHON:-python3}
+
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" != 0 ] && SUDO="sudo"
+    $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || {
+      $SUDO apt-get update -q >/dev/null 2>&1 && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+  else
+    echo "warning: libusb-1.0 not found and apt-get unavailable; ns-export (open3d) may fail" >&2
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  "$PY" -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+# nerfstudio pins most of the stack; numpy must stay < 2 for it.
+"$VENV/bin/python" -m pip install -q -e ".[dev]"
+
+# Offline AlexNet weights for LPIPS (nerfstudio builds it with every splatfacto model).
+export TORCH_HOME=${TORCH_HOME:-$PWD/.cache/torch_home}
+"$VENV/bin/python" -m cagegs_ns.offline_weights "$TORCH_HOME"
+echo "set-up done: $VENV (TORCH_HOME=$TORCH_HOME)"

@@ -1,0 +1,64 @@
+"""Shared fixtures: an offline TORCH_HOME, the shared data folder, and one real splatfacto example run."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ALEXNET = Path("hub") / "checkpoints" / "alexnet-owt-7be5be79.pth"
+
+
+def _has_alexnet(home: Path | str | None) -> bool:
+    return bool(home) and (Path(home) / ALEXNET).is_file()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def torch_home(tmp_path_factory) -> Path:
+    """A TORCH_HOME where splatfacto's LPIPS finds AlexNet weights (set in os.environ, so subprocesses
+    inherit it). An existing one with weights is kept (TORCH_HOME, the repo's .cache/torch_home made by
+    scripts/setup.sh, or ~/.cache/torch); otherwise a temporary folder, filled with a random-weight stub
+    only when a test needs it (`alexnet_stub`)."""
+    for cand in (
+        os.environ.get("TORCH_HOME"),
+        REPO / ".cache" / "torch_home",
+        Path.home() / ".cache" / "torch",
+    ):
+        if _has_alexnet(cand):
+            os.environ["TORCH_HOME"] = str(cand)
+            return Path(cand)
+    home = tmp_path_factory.mktemp("torch_home")
+    os.environ["TORCH_HOME"] = str(home)
+    return home
+
+
+@pytest.fixture(scope="session")
+def alexnet_stub(torch_home: Path) -> Path:
+    """Make sure the AlexNet weights file exists under TORCH_HOME (writes the offline stub if not)."""
+    from cagegs_ns.offline_weights import ensure_offline_alexnet
+
+    home = Path(os.environ.get("TORCH_HOME", torch_home))
+    return ensure_offline_alexnet(home)
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The shared data folder (`../shared/data` next to the repo); skips when it is absent."""
+    path = REPO.parent / "shared" / "data"
+    if not path.is_dir():
+        pytest.skip(f"shared data folder {path} is not available")
+    return path
+
+
+@pytest.fixture(scope="session")
+def example_run(tmp_path_factory, alexnet_stub) -> Path:
+    """config.yml of a real splatfacto run (stock format, 2,000 procedural Gaussians, SH degree 3).
+
+    Written once per session by `cagegs_ns.example.make_example_run`; tests must not modify it.
+    """
+    pytest.importorskip("nerfstudio")
+    from cagegs_ns.example import make_example_run
+
+    return make_example_run(tmp_path_factory.mktemp("example"), n=2000, seed=0, sh_degree=3)

@@ -1,0 +1,104 @@
+"""Cage mesh IO and the closed-manifold check (cagegs_ns.io.mesh)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cagegs_ns.io.mesh import cage_is_closed_manifold, cage_signed_volume, obj_text, read_cage, write_obj
+from cagegs_ns.types import Cage
+
+
+def _icosphere(subdiv: int = 1) -> Cage:
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdiv)
+    return Cage(
+        torch.from_numpy(np.asarray(m.vertices, dtype=np.float64)), torch.from_numpy(np.asarray(m.faces))
+    )
+
+
+def test_obj_round_trip_is_exact_and_keeps_order(tmp_path):
+    cage = _icosphere(1)
+    g = torch.Generator().manual_seed(0)
+    perm = torch.randperm(cage.num_verts, generator=g)
+    inv = torch.argsort(perm)
+    verts = cage.verts[perm] + torch.rand(cage.num_verts, 3, generator=g, dtype=torch.float64) * 1e-9
+    faces = inv[cage.faces]
+    write_obj(tmp_path / "c.obj", verts, faces)
+    back = read_cage(tmp_path / "c.obj")
+    assert back.verts.dtype == torch.float64 and back.faces.dtype == torch.int64
+    assert torch.equal(back.verts, verts)  # 17 significant digits: exact float64
+    assert torch.equal(back.faces, faces)
+
+
+@pytest.mark.parametrize("ext", ["off", "ply", "stl", "glb"])
+def test_read_cage_other_formats(tmp_path, ext):
+    import trimesh
+
+    cage = _icosphere(1)
+    mesh = trimesh.Trimesh(cage.verts.numpy(), cage.faces.numpy(), process=False)
+    mesh.export(tmp_path / f"c.{ext}")
+    back = read_cage(tmp_path / f"c.{ext}")
+    if ext == "stl":  # STL stores triangle soups: only the geometry survives
+        assert back.faces.shape == cage.faces.shape
+        return
+    torch.testing.assert_close(back.verts, cage.verts, atol=1e-6, rtol=0)
+    assert torch.equal(back.faces, cage.faces)
+
+
+def test_read_shared_cages(shared_data):
+    for name in ("neuralcage_sphere_V42_F80.off", "neuralcage_cage_tpose.ply"):
+        cage = read_cage(shared_data / "cages" / name)
+        ok, reason = cage_is_closed_manifold(cage)
+        assert ok, (name, reason)
+        assert cage_signed_volume(cage) > 0, name
+    sphere = read_cage(shared_data / "cages" / "neuralcage_sphere_V42_F80.off")
+    assert sphere.num_verts == 42 and sphere.faces.shape == (80, 3)
+
+
+def test_read_cage_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        read_cage(tmp_path / "missing.obj")
+    (tmp_path / "pts.obj").write_text("v 0 0 0\nv 1 0 0\n")
+    with pytest.raises(ValueError, match="no triangle faces"):
+        read_cage(tmp_path / "pts.obj")
+
+
+def test_manifold_check_detects_problems():
+    cage = _icosphere(1)
+    assert cage_is_closed_manifold(cage) == (True, "ok")
+    assert cage_signed_volume(cage) > 0
+    flipped = Cage(cage.verts, cage.faces.flip(1))
+    assert cage_is_closed_manifold(flipped)[0] and cage_signed_volume(flipped) < 0
+
+    ok, reason = cage_is_closed_manifold(Cage(cage.verts, cage.faces[1:]))
+    assert not ok and "not closed: 3 boundary edges" in reason
+    one_flipped = cage.faces.clone()
+    one_flipped[0] = one_flipped[0].flip(0)
+    ok, reason = cage_is_closed_manifold(Cage(cage.verts, one_flipped))
+    assert not ok and "inconsistent orientation" in reason
+    extra_vert = Cage(torch.cat([cage.verts, torch.zeros(1, 3, dtype=torch.float64)]), cage.faces)
+    ok, reason = cage_is_closed_manifold(extra_vert)
+    assert not ok and "not used by any face" in reason
+    degenerate = cage.faces.clone()
+    degenerate[3, 1] = degenerate[3, 0]
+    ok, reason = cage_is_closed_manifold(Cage(cage.verts, degenerate))
+    assert not ok and "degenerate" in reason
+
+    # two tetrahedra sharing one vertex: every edge has two faces, but vertex 0 has two fans
+    tet = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]], float)
+    tet2 = np.array([[0, 5, 4], [0, 4, 6], [0, 6, 5], [4, 5, 6]])
+    bowtie = Cage(torch.from_numpy(verts), torch.from_numpy(np.concatenate([tet, tet2])))
+    ok, reason = cage_is_closed_manifold(bowtie)
+    assert not ok and "non-manifold vertex 0" in reason
+    assert cage_is_closed_manifold(Cage(torch.from_numpy(verts[:4]), torch.from_numpy(tet)))[0]
+
+
+def test_obj_text_validates():
+    with pytest.raises(ValueError, match=r"verts must have shape \[V, 3\]"):
+        obj_text(np.zeros((3, 2)), np.zeros((1, 3), dtype=int))
+    with pytest.raises(ValueError, match="face indices must be in"):
+        obj_text(np.zeros((3, 3)), np.array([[0, 1, 3]]))
