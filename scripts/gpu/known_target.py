@@ -23,7 +23,9 @@ from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
 
 
-def known_map(verts: torch.Tensor, center: torch.Tensor, scale: float, up: int, stretch: float) -> torch.Tensor:
+def known_map(
+    verts: torch.Tensor, center: torch.Tensor, scale: float, up: int, stretch: float
+) -> torch.Tensor:
     """Stretch along ``up`` by ``stretch``, bend the other first axis quadratically, taper the third."""
     a = (up + 1) % 3
     b = (up + 2) % 3

@@ -22,7 +22,9 @@ for i in range(3):
     t = time.perf_counter()
     img, alpha, _ = rasterization(means, quats, scales, opac, colors, viewmat, K, 400, 400)
     torch.cuda.synchronize()
-    print(f"rasterization 200k -> {tuple(img.shape)} {1e3 * (time.perf_counter() - t):.1f} ms, alpha mean {alpha.mean():.3f}")
+    print(
+        f"rasterization 200k -> {tuple(img.shape)} {1e3 * (time.perf_counter() - t):.1f} ms, alpha mean {alpha.mean():.3f}"
+    )
 
 import trimesh  # noqa: E402
 
@@ -37,4 +39,6 @@ for ce in [4_000_000, 16_000_000, 64_000_000]:
     t = time.perf_counter()
     phi, w = mean_value_coordinates_chunked(x, v, f, ce)
     torch.cuda.synchronize()
-    print(f"MVC 1M x 80 faces f64 chunk {ce}: {time.perf_counter() - t:.3f} s, peak {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB")
+    print(
+        f"MVC 1M x 80 faces f64 chunk {ce}: {time.perf_counter() - t:.3f} s, peak {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB"
+    )

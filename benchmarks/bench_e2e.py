@@ -1,0 +1,154 @@
+"""End-to-end timing of ``ns-cage-deform`` (load → cage learning → MVC → J → covariance → write).
+
+Runs the job in-process, split by stage, for a real run (``--load-config``) and/or synthetic
+sources of N Gaussians (the package's procedural splat written to a .ply), with the exact Jacobian
+and the paper's sampled scheme in the same process. Each case runs twice; the second (warm) run is
+reported and the first (cold: CUDA context, kernels) is kept as ``cold_total_s``.
+
+Usage:
+    python benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --target mesh.obj
+    python benchmarks/bench_e2e.py --device cpu --n 20000 --config outputs/.../config.yml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def machine_info(device: str) -> dict:
+    info = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
+    try:
+        cpu = [ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")]
+        info["cpu"] = cpu[0].split(":", 1)[1].strip() if cpu else platform.processor()
+    except OSError:
+        info["cpu"] = platform.processor()
+    import os
+
+    info["cpu_cores"] = os.cpu_count()
+    if device == "cuda" and torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+        info["cuda"] = torch.version.cuda
+    return info
+
+
+def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dict:
+    from cagegs_ns.cli.deform import DeformCommand
+    from cagegs_ns.pipeline import deform
+
+    results = []
+    for r in range(repeats):
+        kwargs = dict(cmd_kwargs)
+        if "timestamp" in kwargs:
+            kwargs["timestamp"] = f"{kwargs['timestamp']}_{r}"
+        if "output_ply" in kwargs:
+            kwargs["output_ply"] = Path(str(kwargs["output_ply"]).replace(".ply", f"_{r}.ply"))
+        cmd = DeformCommand(device=device, report_png=False, **kwargs)
+        if device == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        outcome = deform(cmd)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        total = time.perf_counter() - t0
+        peak = torch.cuda.max_memory_allocated() if device == "cuda" else None
+        results.append((total, outcome, peak))
+    total, outcome, peak = results[-1]
+    row = {
+        "case": label,
+        "num_gaussians": outcome.report.get("num_gaussians"),
+        "jacobian": cmd_kwargs.get("jacobian", "exact"),
+        "total_s": total,
+        "cold_total_s": results[0][0],
+        "stages_s": outcome.timings,
+        "deformation_stages_s": outcome.timings.get("mvc_jacobian", 0.0)
+        + outcome.timings.get("covariance_sh", 0.0),
+        "peak_gpu_memory_gib": None if peak is None else peak / 2**30,
+        "chamfer_before": outcome.report.get("learning", {}).get("chamfer_before"),
+        "chamfer_after": outcome.report.get("learning", {}).get("chamfer_after"),
+    }
+    print(
+        f"{label:40s} N={row['num_gaussians']:>9,} J={row['jacobian']:7s} total {total:7.2f}s "
+        f"(cold {results[0][0]:.2f}s) deform-stages {row['deformation_stages_s']:.3f}s "
+        + " ".join(f"{k}={v:.2f}" for k, v in outcome.timings.items())
+        + ("" if peak is None else f" peak {peak / 2**30:.2f} GiB")
+    )
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--n", type=int, nargs="*", default=[])
+    ap.add_argument("--config", type=Path, default=None, help="a real splatfacto run")
+    ap.add_argument("--target", type=Path, default=None, help="target (default: the procedural mesh)")
+    ap.add_argument("--target-up", default=None)
+    ap.add_argument("--source-up", default="y")
+    ap.add_argument("--sampled", action="store_true", help="also time the paper's sampled Jacobian")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--repeats", type=int, default=2)
+    args = ap.parse_args()
+
+    from cagegs_ns.example import make_procedural_splats, make_procedural_target_mesh
+    from cagegs_ns.io.ply import write_gaussian_ply
+
+    tmp = Path(tempfile.mkdtemp(prefix="cagegs_bench_"))
+    target = args.target
+    if target is None:
+        target = tmp / "target.obj"
+        make_procedural_target_mesh().export(target)
+    common = {"target": target, "target_up": args.target_up, "source_up": args.source_up}
+    rows = []
+    jac_modes = ["exact", "sampled"] if args.sampled else ["exact"]
+    if args.config is not None:
+        for jac in jac_modes:
+            rows.append(
+                run_case(
+                    f"run {args.config.parent.name}",
+                    dict(
+                        common,
+                        load_config=args.config,
+                        jacobian=jac,
+                        output_dir=tmp / "runs",
+                        timestamp=f"b_{jac}",
+                    ),
+                    args.device,
+                    args.repeats,
+                )
+            )
+    for n in args.n:
+        ply = tmp / f"src_{n}.ply"
+        write_gaussian_ply(ply, make_procedural_splats(n=n, sh_degree=3, seed=0))
+        for jac in jac_modes:
+            rows.append(
+                run_case(
+                    f"procedural ply {n}",
+                    dict(common, load_ply=ply, jacobian=jac, output_ply=tmp / f"out_{n}_{jac}.ply"),
+                    args.device,
+                    args.repeats,
+                )
+            )
+    for row in rows:
+        if row["jacobian"] == "sampled":
+            ref = next((r for r in rows if r["case"] == row["case"] and r["jacobian"] == "exact"), None)
+            if ref:
+                row["sampled_over_exact_deformation_time"] = row["deformation_stages_s"] / max(
+                    ref["deformation_stages_s"], 1e-9
+                )
+    info = machine_info(args.device)
+    name = info.get("gpu", "cpu").replace(" ", "_") if args.device == "cuda" else "cpu"
+    out = args.out or Path(__file__).parent / "results" / f"e2e_{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": info, "device": args.device, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

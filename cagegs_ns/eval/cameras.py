@@ -1,0 +1,304 @@
+"""Pinhole cameras for the benchmarks: orbits, projection, OpenGL matrices, nerfstudio transforms.json.
+
+Conventions:
+    Camera-to-world matrices [C, 4, 4] use the nerfstudio/OpenGL convention: the camera looks along
+    its −z axis, +y is up in the image, +x is right. Pixel coordinates (u, v) run right and down
+    from the image's top-left corner, pixel centres at half-integers (pixel (i, j) spans
+    [j, j+1] × [i, i+1]), as in nerfstudio and gsplat; a camera point (x, y, z) with z < 0 lands
+    at u = cx + fx·x/(−z), v = cy − fy·y/(−z). C cameras, P points.
+
+No nerfstudio import here: ``transforms.json`` is written and read as plain JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+
+
+@dataclass
+class CameraSet:
+    """C pinhole cameras sharing intrinsics.
+
+    Attributes:
+        c2w: [C, 4, 4] float64 camera-to-world (nerfstudio/OpenGL convention).
+        fx: focal length along x in pixels.
+        fy: focal length along y in pixels.
+        cx: principal point x in pixels.
+        cy: principal point y in pixels.
+        width: image width in pixels.
+        height: image height in pixels.
+    """
+
+    c2w: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        self.c2w = np.asarray(self.c2w, dtype=np.float64)
+        if self.c2w.ndim != 3 or self.c2w.shape[1:] != (4, 4):
+            raise ValueError(f"c2w must have shape [C, 4, 4], got {self.c2w.shape}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+
+    def __len__(self) -> int:
+        return int(self.c2w.shape[0])
+
+    def subset(self, idx: list[int] | np.ndarray) -> CameraSet:
+        """The cameras at the given indices."""
+        return CameraSet(
+            self.c2w[np.asarray(idx, dtype=np.int64)],
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.width,
+            self.height,
+        )
+
+    def transformed(self, transform: np.ndarray, scale: float = 1.0) -> CameraSet:
+        """The cameras after a nerfstudio dataparser transform: ``c2w ← T·c2w``, translation ``× scale``.
+
+        Args:
+            transform: [3, 4] or [4, 4] rigid transform (``dataparser_transforms.json``'s "transform").
+            scale: its "scale".
+        """
+        t = np.asarray(transform, dtype=np.float64)
+        if t.shape == (3, 4):
+            t = np.concatenate([t, [[0.0, 0.0, 0.0, 1.0]]])
+        if t.shape != (4, 4):
+            raise ValueError(f"transform must be [3, 4] or [4, 4], got {t.shape}")
+        out = t[None] @ self.c2w
+        out[:, :3, 3] *= scale
+        return CameraSet(out, self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | tuple = (0.0, 1.0, 0.0)) -> np.ndarray:
+    """[4, 4] camera-to-world of a camera at ``eye`` looking at ``target`` (OpenGL convention).
+
+    Raises:
+        ValueError: if eye equals target, or the view direction is parallel to ``up``.
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    fwd = target - eye
+    n = np.linalg.norm(fwd)
+    if n < 1e-12:
+        raise ValueError("camera eye and target coincide")
+    fwd = fwd / n
+    right = np.cross(fwd, up)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError("view direction is parallel to the up vector")
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(right, fwd)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, -fwd, eye
+    return c2w
+
+
+def focal_from_fov(fov_deg: float, size: int) -> float:
+    """Focal length in pixels of a field of view of ``fov_deg`` across ``size`` pixels."""
+    if not 0 < fov_deg < 180:
+        raise ValueError(f"field of view must be in (0, 180) degrees, got {fov_deg}")
+    return size / 2.0 / math.tan(math.radians(fov_deg) / 2.0)
+
+
+def framing_distance(radius: float, fov_deg: float, margin: float = 1.1) -> float:
+    """Distance at which a sphere of ``radius`` fits a field of view of ``fov_deg`` (times ``margin``)."""
+    return radius / math.sin(math.radians(fov_deg) / 2.0) * margin
+
+
+def orbit_directions(
+    num: int, min_elevation_deg: float = -30.0, max_elevation_deg: float = 80.0, offset: float = 0.5
+) -> np.ndarray:
+    """[C, 3] unit directions, a Fibonacci spiral over a band of elevations (y up).
+
+    Args:
+        num: number of directions C.
+        min_elevation_deg: lowest elevation above the xz plane.
+        max_elevation_deg: highest elevation (below 90 keeps ``look_at`` with y up well posed).
+        offset: in (0, 1): where each direction sits in its band slot; another offset gives a
+            disjoint, interleaved set (held-out views).
+    """
+    if num < 1:
+        raise ValueError(f"num must be at least 1, got {num}")
+    if not -90 < min_elevation_deg < max_elevation_deg < 90:
+        raise ValueError(
+            f"need -90 < min_elevation < max_elevation < 90, got {min_elevation_deg}, {max_elevation_deg}"
+        )
+    lo, hi = math.sin(math.radians(min_elevation_deg)), math.sin(math.radians(max_elevation_deg))
+    i = np.arange(num, dtype=np.float64)
+    y = lo + (hi - lo) * (i + offset) / num
+    r = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
+    phi = GOLDEN_ANGLE * i + math.pi * offset
+    return np.stack([r * np.sin(phi), y, r * np.cos(phi)], 1)
+
+
+def orbit_cameras(
+    num: int,
+    center: np.ndarray,
+    distance: float,
+    fov_deg: float,
+    width: int,
+    height: int | None = None,
+    min_elevation_deg: float = -30.0,
+    max_elevation_deg: float = 80.0,
+    offset: float = 0.5,
+) -> CameraSet:
+    """C cameras on a sphere of radius ``distance`` around ``center``, looking at it (y up).
+
+    Args:
+        num: number of cameras C.
+        center: [3] point looked at.
+        distance: camera distance from ``center``.
+        fov_deg: horizontal field of view.
+        width: image width in pixels.
+        height: image height (default: width).
+        min_elevation_deg: see :func:`orbit_directions`.
+        max_elevation_deg: see :func:`orbit_directions`.
+        offset: see :func:`orbit_directions`.
+    """
+    height = width if height is None else height
+    center = np.asarray(center, dtype=np.float64)
+    dirs = orbit_directions(num, min_elevation_deg, max_elevation_deg, offset)
+    c2w = np.stack([look_at(center + distance * d, center) for d in dirs])
+    f = focal_from_fov(fov_deg, width)
+    return CameraSet(c2w, f, f, width / 2.0, height / 2.0, int(width), int(height))
+
+
+def project_points(
+    points: np.ndarray, c2w: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates of world points seen by one camera.
+
+    Args:
+        points: [P, 3] world points.
+        c2w: [4, 4] camera-to-world (OpenGL convention).
+        fx: focal length x.
+        fy: focal length y.
+        cx: principal point x.
+        cy: principal point y.
+
+    Returns:
+        uv: [P, 2] pixel coordinates (u right, v down, pixel centres at half-integers).
+        depth: [P] distance along the viewing direction (> 0 in front of the camera).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    w2c = np.linalg.inv(np.asarray(c2w, dtype=np.float64))
+    pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
+    depth = -pc[:, 2]
+    safe = np.where(np.abs(depth) > 1e-300, depth, 1e-300)
+    uv = np.stack([cx + fx * pc[:, 0] / safe, cy - fy * pc[:, 1] / safe], 1)
+    return uv, depth
+
+
+def gl_projection(
+    fx: float, fy: float, cx: float, cy: float, width: int, height: int, near: float, far: float
+) -> np.ndarray:
+    """[4, 4] OpenGL projection matrix of a pinhole camera, consistent with :func:`project_points`.
+
+    NDC x = −1 is the left edge of pixel column 0 and NDC y = +1 the top edge of pixel row 0 (rows
+    read back with ``glReadPixels`` come bottom first and must be flipped).
+    """
+    if not 0 < near < far:
+        raise ValueError(f"need 0 < near < far, got near={near}, far={far}")
+    return np.array(
+        [
+            [2.0 * fx / width, 0.0, 1.0 - 2.0 * cx / width, 0.0],
+            [0.0, 2.0 * fy / height, 2.0 * cy / height - 1.0, 0.0],
+            [0.0, 0.0, -(far + near) / (far - near), -2.0 * far * near / (far - near)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
+
+
+def write_transforms(
+    data_dir: str | os.PathLike, cameras: CameraSet, file_paths: list[str], extra: dict | None = None
+) -> Path:
+    """Write a nerfstudio ``transforms.json`` (camera_model OPENCV, no distortion).
+
+    Args:
+        data_dir: dataset folder (must exist); file paths are relative to it.
+        cameras: the C cameras.
+        file_paths: C image paths relative to ``data_dir``.
+        extra: more top-level keys (e.g. a description of how the images were made).
+
+    Returns:
+        The transforms.json path.
+    """
+    if len(file_paths) != len(cameras):
+        raise ValueError(f"{len(file_paths)} image paths for {len(cameras)} cameras")
+    meta = {
+        "camera_model": "OPENCV",
+        "fl_x": float(cameras.fx),
+        "fl_y": float(cameras.fy),
+        "cx": float(cameras.cx),
+        "cy": float(cameras.cy),
+        "w": int(cameras.width),
+        "h": int(cameras.height),
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "frames": [
+            {"file_path": fp, "transform_matrix": m.tolist()}
+            for fp, m in zip(file_paths, cameras.c2w, strict=True)
+        ],
+    }
+    meta.update(extra or {})
+    path = Path(data_dir) / "transforms.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def read_transforms(path: str | os.PathLike) -> tuple[CameraSet, list[Path]]:
+    """Read a nerfstudio ``transforms.json`` with shared pinhole intrinsics.
+
+    Args:
+        path: the transforms.json file, or its folder.
+
+    Returns:
+        (cameras, absolute image paths).
+
+    Raises:
+        ValueError: if intrinsics are missing, per frame, or the camera has distortion.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "transforms.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"transforms file {path} does not exist")
+    meta = json.loads(path.read_text())
+    frames = meta.get("frames") or []
+    if not frames:
+        raise ValueError(f"{path}: no frames")
+    missing = [k for k in ("fl_x", "fl_y", "cx", "cy", "w", "h") if k not in meta]
+    if missing:
+        raise ValueError(f"{path}: needs shared intrinsics at the top level; missing {missing}")
+    if any(abs(float(meta.get(k, 0.0))) > 0 for k in ("k1", "k2", "k3", "k4", "p1", "p2")):
+        raise ValueError(f"{path}: distorted cameras are not supported here (k1..p2 must be 0)")
+    c2w = np.array([f["transform_matrix"] for f in frames], dtype=np.float64)
+    cams = CameraSet(
+        c2w,
+        float(meta["fl_x"]),
+        float(meta["fl_y"]),
+        float(meta["cx"]),
+        float(meta["cy"]),
+        int(meta["w"]),
+        int(meta["h"]),
+    )
+    return cams, [path.parent / f["file_path"] for f in frames]

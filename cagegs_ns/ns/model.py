@@ -1,0 +1,441 @@
+"""`CageGSModel`: a splatfacto model that carries its cage deformation and re-evaluates it for any λ.
+
+A run written by `ns-cage-deform` stores, next to the six `gauss_params.*` (the Gaussians at the
+run's λ), the source Gaussians and the deformation at λ = 1 as `cage_*` buffers. Because mean value
+coordinates are linear in the cage (DESIGN §4), every λ follows without any MVC:
+
+    μ(λ) = λ·μ' + (1−λ)·μ,    J(λ) = λ·J + (1−λ)·I,
+
+and the covariance and SH colour follow from J(λ) as in DESIGN §7. The viewer gets a λ slider, a
+"Show cages" checkbox (source and current-λ cages as wireframes) and a "Write run at current λ"
+button. A checkpoint without `cage_*` buffers (plain splatfacto) loads as plain splatfacto, with the
+cage controls hidden.
+
+How the viewer reaches the model: nerfstudio's `Viewer` collects every public attribute of the
+pipeline that is a `ViewerElement` (installed as GUI controls) or a `ViewerControl` (`_setup(viewer)`
+is called once the GUI exists). `CageGSModel.viewer_control` is a `ViewerControl` subclass whose
+`_setup` also tells the model, which then draws the cages with `viewer.viser_server.scene` and
+learns its run directory from `viewer.log_filename.parent`.
+
+Conventions: quats wxyz, scales log, features_rest [N, K-1, 3] in gsplat's real-SH ordering; N
+gaussians, V cage vertices, F cage faces.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Literal, Mapping, Optional, Tuple, Type
+
+import numpy as np
+import torch
+from nerfstudio.models.splatfacto import SplatfactoModel, SplatfactoModelConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+from nerfstudio.viewer.viewer_elements import ViewerButton, ViewerCheckbox, ViewerControl, ViewerSlider
+from torch import Tensor
+
+from cagegs_ns.types import Splats
+
+CAGE_BUFFERS: Dict[str, Tuple[Tuple[int, ...], torch.dtype]] = {
+    "cage_source_means": ((0, 3), torch.float32),
+    "cage_deformed_means": ((0, 3), torch.float32),
+    "cage_jacobian": ((0, 3, 3), torch.float32),
+    "cage_source_quats": ((0, 4), torch.float32),
+    "cage_source_scales": ((0, 3), torch.float32),
+    "cage_source_features_rest": ((0, 0, 3), torch.float32),
+    "cage_source_verts": ((0, 3), torch.float32),
+    "cage_deformed_verts": ((0, 3), torch.float32),
+    "cage_faces": ((0, 3), torch.int64),
+    "cage_lambda": ((), torch.float32),
+}
+"""Buffer name -> (empty shape at init, dtype). The first six are per Gaussian ([N, ...])."""
+
+PER_GAUSSIAN_BUFFERS = (
+    "cage_source_means",
+    "cage_deformed_means",
+    "cage_jacobian",
+    "cage_source_quats",
+    "cage_source_scales",
+    "cage_source_features_rest",
+)
+
+SLIDER_NAME = "Deformation λ"
+SHOW_CAGES_NAME = "Show cages"
+WRITE_RUN_NAME = "Write run at current λ"
+
+
+@dataclass
+class CageGSModelConfig(SplatfactoModelConfig):
+    """Splatfacto with a cage deformation that can be re-evaluated for any λ."""
+
+    _target: Type = field(default_factory=lambda: CageGSModel)
+    interpolation: float = 1.0
+    """λ the run was written at (recorded for reference; the checkpoint's `cage_lambda` buffer is what
+    the model loads and the slider starts from)."""
+    show_cages: bool = True
+    """Draw the source and current-λ cages as wireframes in the viewer by default."""
+    slider_range: Tuple[float, float] = (-0.5, 1.5)
+    """Range of the viewer's λ slider (λ < 0 and λ > 1 extrapolate the deformation)."""
+    slider_step: float = 0.01
+    """Step of the viewer's λ slider."""
+    slider_precision: Literal["auto", "float32", "float64"] = "auto"
+    """Maths of the λ update: "float64" = `apply_deformation` (float64 reference, torch SVD),
+    "float32" = `apply_deformation_fast` (float32, Jacobi SVD), "auto" = float32 on CUDA, float64 on
+    CPU."""
+
+
+class _CageViewerControl(ViewerControl):
+    """A `ViewerControl` that calls back once nerfstudio's viewer has set it up."""
+
+    def __init__(self, on_setup: Callable[[Any], None]) -> None:
+        self._on_setup = on_setup
+
+    def _setup(self, viewer: Any) -> None:
+        super()._setup(viewer)
+        self._on_setup(viewer)
+
+
+class CageGSModel(SplatfactoModel):
+    """Splatfacto model with `cage_*` buffers and viewer controls for the deformation λ.
+
+    Args:
+        config: the model config.
+    """
+
+    config: CageGSModelConfig
+
+    def populate_modules(self) -> None:
+        super().populate_modules()
+        for name in CAGE_BUFFERS:
+            self.register_buffer(name, self._empty_cage_buffer(name), persistent=True)
+        self._lambda = float(self.config.interpolation)
+        # the run "Write run at current λ" copies: set from the viewer (or by the caller)
+        self.run_dir: Optional[Path] = None
+        self._cage_nodes: Dict[str, Any] = {}
+        lo, hi = self.config.slider_range
+        self.lambda_slider = ViewerSlider(
+            SLIDER_NAME,
+            default_value=self._lambda,
+            min_value=float(lo),
+            max_value=float(hi),
+            step=float(self.config.slider_step),
+            cb_hook=self._on_lambda_slider,
+            hint="Interpolate the cage deformation: 0 = source, 1 = deformed.",
+        )
+        self.show_cages_checkbox = ViewerCheckbox(
+            SHOW_CAGES_NAME,
+            default_value=bool(self.config.show_cages),
+            cb_hook=self._on_show_cages,
+            hint="Draw the source (blue) and current-λ (orange) cages as wireframes.",
+        )
+        self.write_run_button = ViewerButton(WRITE_RUN_NAME, cb_hook=self._on_write_run)
+        self.viewer_control = _CageViewerControl(self._on_viewer_setup)
+        self._sync_viewer_elements()
+
+    # ------------------------------------------------------------------ state
+
+    def _empty_cage_buffer(self, name: str) -> Tensor:
+        """The value of buffer `name` for a model without a cage (zero Gaussians; λ from the config)."""
+        shape, dtype = CAGE_BUFFERS[name]
+        if name == "cage_source_features_rest":
+            shape = (0, self.features_rest.shape[1], 3)
+        if name == "cage_lambda":
+            return torch.tensor(float(self.config.interpolation), dtype=dtype, device=self.means.device)
+        return torch.zeros(shape, dtype=dtype, device=self.means.device)
+
+    @property
+    def has_cage(self) -> bool:
+        """Whether the loaded checkpoint carries a cage deformation for the current Gaussians."""
+        n = self.num_points
+        return n > 0 and all(getattr(self, name).shape[0] == n for name in PER_GAUSSIAN_BUFFERS)
+
+    @property
+    def interpolation(self) -> float:
+        """The λ the Gaussians currently hold."""
+        return self._lambda
+
+    def source_splats(self) -> Splats:
+        """The source Gaussians (λ = 0) from the `cage_*` buffers; opacities and colours as loaded."""
+        return Splats(
+            means=self.cage_source_means,
+            quats=self.cage_source_quats,
+            scales=self.cage_source_scales,
+            opacities=self.opacities.detach(),
+            features_dc=self.features_dc.detach(),
+            features_rest=self.cage_source_features_rest,
+        )
+
+    def cage_verts_at(self, lam: float) -> Tensor:
+        """Cage vertices C(λ) = λ·C_s→t + (1−λ)·C_s, [V, 3]."""
+        return torch.lerp(self.cage_source_verts, self.cage_deformed_verts, float(lam))
+
+    def load_state_dict(self, dict: Mapping[str, Any], **kwargs: Any):  # type: ignore[override]
+        """Load a checkpoint, resizing the `cage_*` buffers to the checkpoint's shapes.
+
+        A checkpoint without the buffers (plain splatfacto) gets empty ones, so a strict load passes
+        and the cage controls stay hidden. Nothing is recomputed: the Gaussians are the checkpoint's.
+        """
+        state = dict
+        for name, (_, dtype) in CAGE_BUFFERS.items():
+            if name in state:
+                value = state[name]
+                new_dtype = torch.int64 if dtype == torch.int64 else value.dtype
+                self._buffers[name] = torch.zeros(value.shape, dtype=new_dtype, device=self.device)
+            else:
+                self._buffers[name] = self._empty_cage_buffer(name)
+                state[name] = self._buffers[name]
+        result = super().load_state_dict(state, **kwargs)
+        if self.cage_source_means.shape[0] > 0:
+            self._check_cage_shapes()
+        self._lambda = float(self.cage_lambda) if self.has_cage else float(self.config.interpolation)
+        self.lambda_slider.default_value = self._lambda
+        self._sync_viewer_elements()
+        return result
+
+    def _check_cage_shapes(self) -> None:
+        """Raise `ValueError` if loaded cage buffers contradict each other or the Gaussians."""
+        n = self.num_points
+        expect = {
+            "cage_source_means": (n, 3),
+            "cage_deformed_means": (n, 3),
+            "cage_jacobian": (n, 3, 3),
+            "cage_source_quats": (n, 4),
+            "cage_source_scales": (n, 3),
+            "cage_source_features_rest": (n,) + tuple(self.features_rest.shape[1:]),
+        }
+        for name, shape in expect.items():
+            got = tuple(getattr(self, name).shape)
+            if got != shape:
+                raise ValueError(f"checkpoint buffer {name} has shape {got}, expected {shape}")
+        if self.cage_source_verts.shape != self.cage_deformed_verts.shape:
+            raise ValueError(
+                f"cage_source_verts {tuple(self.cage_source_verts.shape)} and cage_deformed_verts "
+                f"{tuple(self.cage_deformed_verts.shape)} differ in shape"
+            )
+
+    # ------------------------------------------------------------------ λ update
+
+    def set_interpolation(self, lam: float) -> None:
+        """Re-evaluate the deformation at `lam` and write it into the Gaussians in place.
+
+        Updates means, quats, scales and features_rest (under `no_grad`, on the model's device), so the
+        next render shows the new λ; opacities and features_dc are unchanged. Also redraws the
+        current-λ cage when the viewer shows the cages.
+
+        Args:
+            lam: interpolation weight; 0 gives the source, 1 the deformed model, other values
+                extrapolate.
+
+        Raises:
+            ValueError: if the model has no cage buffers, or `lam` is not finite.
+        """
+        if not self.has_cage:
+            raise ValueError(
+                "this checkpoint has no cage_* buffers (plain splatfacto): nothing to interpolate"
+            )
+        lam = float(lam)
+        if not math.isfinite(lam):
+            raise ValueError(f"interpolation must be finite, got {lam}")
+        with torch.no_grad():
+            out = deform_at_lambda(
+                lam, self.source_splats(), self.cage_deformed_means, self.cage_jacobian, self._use_fast_path()
+            )
+            for name in ("means", "quats", "scales", "features_rest"):
+                self.gauss_params[name].copy_(getattr(out, name))
+        self._lambda = lam
+        self._draw_cages()
+
+    def _use_fast_path(self) -> bool:
+        if self.config.slider_precision == "auto":
+            return self.means.device.type == "cuda"
+        return self.config.slider_precision == "float32"
+
+    def _on_lambda_slider(self, element: ViewerSlider) -> None:
+        # Viser queues one callback per GUI update; reading the value when the callback runs (and
+        # skipping a λ already shown) folds a burst of slider moves into one update.
+        lam = float(element.value)
+        if self.has_cage and lam != self._lambda:
+            self.set_interpolation(lam)
+
+    # ------------------------------------------------------------------ viewer glue
+
+    def _sync_viewer_elements(self) -> None:
+        """Show the cage controls only when there is a cage (before or after GUI install)."""
+        enabled = self.has_cage
+        for element in (self.lambda_slider, self.show_cages_checkbox, self.write_run_button):
+            element.visible = enabled
+            element.disabled = not enabled
+            if element.gui_handle is not None:
+                element.set_visible(enabled)
+                element.set_disabled(not enabled)
+
+    def _on_viewer_setup(self, viewer: Any) -> None:
+        log_filename = getattr(viewer, "log_filename", None)
+        if self.run_dir is None and log_filename is not None:
+            self.run_dir = Path(log_filename).parent
+        self._draw_cages()
+
+    def _viser_server(self) -> Any:
+        return getattr(self.viewer_control, "viser_server", None)
+
+    def _on_show_cages(self, element: ViewerCheckbox) -> None:
+        self._draw_cages()
+
+    def _draw_cages(self) -> None:
+        """Add / update / remove the cage wireframes in the viewer's scene (no-op without a viewer).
+
+        The cages are `add_mesh_simple(..., wireframe=True)` nodes (viser 0.2.7 has no line-segment
+        primitive) in the viewer's scene frame, i.e. world coordinates times
+        `VISER_NERFSTUDIO_SCALE_RATIO`, like nerfstudio's own camera frustums and point clouds.
+        """
+        server = self._viser_server()
+        if server is None:
+            return
+        if not (self.has_cage and self.cage_faces.shape[0] > 0 and bool(self.show_cages_checkbox.value)):
+            for handle in self._cage_nodes.values():
+                handle.remove()
+            self._cage_nodes.clear()
+            return
+        from nerfstudio.viewer.viewer import VISER_NERFSTUDIO_SCALE_RATIO
+
+        faces = self.cage_faces.detach().cpu().numpy().astype(np.uint32)
+        cages = {"/cagegs/deformed_cage": (self.cage_verts_at(self._lambda), (255, 140, 0))}
+        if "/cagegs/source_cage" not in self._cage_nodes:
+            cages["/cagegs/source_cage"] = (self.cage_source_verts, (90, 160, 255))
+        for name, (verts, color) in cages.items():
+            self._cage_nodes[name] = server.scene.add_mesh_simple(
+                name,
+                vertices=verts.detach().cpu().numpy().astype(np.float32) * VISER_NERFSTUDIO_SCALE_RATIO,
+                faces=faces,
+                color=color,
+                wireframe=True,
+            )
+
+    def _on_write_run(self, element: ViewerButton) -> None:
+        if self.run_dir is None:
+            CONSOLE.print("[bold red]cagegs: no run directory known; cannot write a run")
+            return
+        try:
+            out = self.write_run_at_current_lambda(self.run_dir)
+        except (ValueError, OSError) as e:  # viser runs callbacks in a thread pool that drops exceptions
+            CONSOLE.print(f"[bold red]cagegs: could not write the run: {e}")
+            return
+        CONSOLE.print(f"[bold green]cagegs: wrote the run at λ={self._lambda:.3f}: {out}")
+
+    # ------------------------------------------------------------------ writing
+
+    def write_run_at_current_lambda(self, run_dir: Optional[Path] = None) -> Path:
+        """Write the Gaussians at the current λ as a new cagegs run beside `run_dir`.
+
+        Uses `cagegs_ns.io.run_writer.write_run` (atomic): the new run holds the source config, the
+        checkpoint with the current Gaussians, the `cage_*` buffers with `cage_lambda` = λ, and the
+        source run's other files, in a new timestamp folder.
+
+        Args:
+            run_dir: the run this model was loaded from (the folder holding config.yml); default
+                `self.run_dir` (set by the viewer).
+
+        Returns:
+            The new run's config.yml (loads with `eval_setup` / `ns-viewer`).
+
+        Raises:
+            ValueError: if no run directory is known or the model has no cage.
+        """
+        run_dir = Path(run_dir) if run_dir is not None else self.run_dir
+        if run_dir is None:
+            raise ValueError("no run directory: pass run_dir (the folder holding config.yml)")
+        if not self.has_cage:
+            raise ValueError("this checkpoint has no cage_* buffers (plain splatfacto): nothing to write")
+        return write_run_at_lambda(run_dir, self)
+
+
+# ---------------------------------------------------------------------- λ maths
+
+
+def deform_at_lambda(
+    lam: float, source: Splats, deformed_means: Tensor, jacobian: Tensor, fast: bool = False
+) -> Splats:
+    """Gaussians deformed by the λ-interpolated cage map (DESIGN §4, §7), via `cagegs_ns.ops.deform`.
+
+    μ(λ) = λ·μ' + (1−λ)·μ and J(λ) = λ·J + (1−λ)·I; quats and scales from the SVD of J(λ)·R·S, SH
+    rotated by the polar rotation of J(λ); opacities and features_dc unchanged.
+
+    Args:
+        lam: interpolation weight (0 = source, 1 = deformed; others extrapolate).
+        source: the N source Gaussians.
+        deformed_means: [N, 3] deformed centres μ' at λ = 1.
+        jacobian: [N, 3, 3] J = ∂μ'/∂μ at λ = 1.
+        fast: `apply_deformation_fast` (maths in the inputs' dtype: Jacobi SVD, 12 SH directions)
+            instead of the float64 reference `apply_deformation`.
+
+    Returns:
+        The Gaussians at λ, in the dtypes and on the device of `source`.
+    """
+    from cagegs_ns.ops.deform import DeformField, apply_deformation, apply_deformation_fast
+
+    if fast:
+        return apply_deformation_fast(source, deformed_means, jacobian, lam)
+    every = torch.ones(source.num, dtype=torch.bool, device=source.means.device)
+    field = DeformField(deformed_means=deformed_means, jacobian=jacobian, inside=every, finite=every)
+    return apply_deformation(source, field, lam)[0]
+
+
+# ---------------------------------------------------------------------- run writer
+
+_NOT_COPIED = ("config.yml", "deform_report.json", "dataparser_transforms.json", "viewer_log_filename.txt")
+"""Top-level files of a run that `write_run` writes itself (or that are the viewer's own log)."""
+
+
+def write_run_at_lambda(run_dir: Path, model: CageGSModel) -> Path:
+    """Write `model`'s current Gaussians as a new cagegs run beside `run_dir`, via `write_run`.
+
+    The new run is `<output_dir>/<experiment>/cagegs/<now>` (a sibling when `run_dir` is a cagegs
+    run): the source config and checkpoint with the Gaussians replaced, the model's `cage_*` buffers
+    (with `cage_lambda` = the current λ) and the source run's other top-level files (cages, ...).
+
+    Args:
+        run_dir: the run the model was loaded from (`<output_dir>/<experiment>/<method>/<timestamp>`).
+        model: the loaded model.
+
+    Returns:
+        The new run's config.yml.
+    """
+    from cagegs_ns.io.checkpoint import (
+        find_latest_checkpoint,
+        load_splatfacto_checkpoint,
+        splats_from_pipeline_state,
+    )
+    from cagegs_ns.io.run_writer import default_timestamp, write_run
+
+    run_dir = Path(run_dir).resolve()
+    config_path = run_dir / "config.yml"
+    source_ckpt, _, _ = load_splatfacto_checkpoint(find_latest_checkpoint(config_path))
+    source_ckpt["pipeline"] = {
+        k: v for k, v in source_ckpt["pipeline"].items() if not k.removeprefix("_model.").startswith("cage_")
+    }
+    gauss = {f"_model.gauss_params.{k}": v.detach().cpu() for k, v in model.gauss_params.items()}
+    buffers = {name: getattr(model, name).detach().cpu() for name in CAGE_BUFFERS}
+    buffers["cage_lambda"] = torch.tensor(model.interpolation, dtype=torch.float32)
+    files = {
+        p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file() and p.name not in _NOT_COPIED
+    }
+    output_dir, experiment = run_dir.parents[2], run_dir.parents[1].name
+    stamp = timestamp = default_timestamp()
+    i = 0
+    while (output_dir / experiment / "cagegs" / timestamp).exists():
+        i += 1
+        timestamp = f"{stamp}_{i}"
+    return write_run(
+        config_path,
+        output_dir,
+        experiment,
+        splats_from_pipeline_state(gauss, "model"),
+        method_name="cagegs",
+        timestamp=timestamp,
+        extra_buffers=buffers,
+        files=files,
+        report={"written_by": "cagegs viewer: Write run at current λ", "source_run": str(run_dir)},
+        source_ckpt=source_ckpt,
+        interpolation=model.interpolation,
+    )
