@@ -224,13 +224,22 @@ def _jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-def viewer_buffers(source: Splats, field_, cage_s: Cage, cage_d: Cage, lam: float) -> dict[str, torch.Tensor]:
-    """Buffers the ``cagegs`` viewer model needs to re-evaluate any λ without MVC."""
+def viewer_buffers(
+    source: Splats, field_, cage_s: Cage, cage_d: Cage, lam: float, position_only: bool = False
+) -> dict[str, torch.Tensor]:
+    """Buffers the ``cagegs`` viewer model needs to re-evaluate any λ without MVC.
+
+    With ``position_only`` (``--covariance keep``) the stored Jacobian is the identity, so the
+    viewer's slider moves centres only, like the run itself.
+    """
     f32 = torch.float32
+    jac = field_.jacobian.detach().to("cpu", f32)
+    if position_only:
+        jac = torch.eye(3, dtype=f32).expand_as(jac).contiguous()
     return {
         "cage_source_means": source.means.detach().to("cpu", f32),
         "cage_deformed_means": field_.deformed_means.detach().to("cpu", f32),
-        "cage_jacobian": field_.jacobian.detach().to("cpu", f32),
+        "cage_jacobian": jac,
         "cage_source_quats": source.quats.detach().to("cpu", f32),
         "cage_source_scales": source.scales.detach().to("cpu", f32),
         "cage_source_features_rest": source.features_rest.detach().to("cpu", f32),
@@ -419,7 +428,8 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
         covariance=cmd.covariance,
         outside=cmd.outside,
         interpolation=cmd.interpolation,
-        rotate_sh=cmd.rotate_sh,
+        # Position-only means position-only: no SH rotation either.
+        rotate_sh=cmd.rotate_sh and cmd.covariance != "keep",
         mode=cmd.mode,
         seed=cmd.seed,
     )
@@ -488,7 +498,9 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
                 experiment_name=plan.experiment_name,
                 method_name=cmd.method,
                 timestamp=plan.timestamp,
-                extra_buffers=viewer_buffers(splats, field_, cage_s, cage_d, cmd.interpolation)
+                extra_buffers=viewer_buffers(
+                    splats, field_, cage_s, cage_d, cmd.interpolation, cmd.covariance == "keep"
+                )
                 if cmd.method == "cagegs"
                 else None,
                 files=files,

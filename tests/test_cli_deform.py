@@ -1,0 +1,328 @@
+"""``ns-cage-deform`` from the outside: checkpoints written to disk (float32 storage), manual cages,
+λ, baselines, and every refusal (one readable line, exit code 2, nothing written)."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import tyro
+
+from cagegs_ns.cli._common import run_cli
+from cagegs_ns.cli.deform import DeformCommand
+from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+from cagegs_ns.io.mesh import write_obj
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# float64 references written here
+# ---------------------------------------------------------------------------------------------
+
+
+def _quat_to_rot(q: torch.Tensor) -> torch.Tensor:
+    q = torch.nn.functional.normalize(q.double(), dim=-1)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(-1, 3, 3)  # fmt: skip
+
+
+def _cov(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
+    r = _quat_to_rot(quats)
+    s = torch.diag_embed(log_scales.double().exp())
+    m = r @ s
+    return m @ m.transpose(1, 2)
+
+
+def _sh_deg1_3(d: torch.Tensor) -> torch.Tensor:
+    """Real SH bands 1..3 with gsplat's constants and signs, [P, 15]."""
+    x, y, z = d.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    c1 = 0.4886025119029199
+    return torch.stack(
+        [
+            -c1 * y, c1 * z, -c1 * x,
+            1.0925484305920792 * x * y, -1.0925484305920792 * y * z,
+            0.31539156525252005 * (2 * zz - xx - yy), -1.0925484305920792 * x * z,
+            0.5462742152960396 * (xx - yy),
+            -0.5900435899266435 * y * (3 * xx - yy), 2.890611442640554 * x * y * z,
+            -0.4570457994644658 * y * (4 * zz - xx - yy),
+            0.3731763325901154 * z * (2 * zz - 3 * xx - 3 * yy),
+            -0.4570457994644658 * x * (4 * zz - xx - yy), 1.445305721320277 * z * (xx - yy),
+            -0.5900435899266435 * x * (xx - 3 * yy),
+        ],
+        -1,
+    )  # fmt: skip
+
+
+def _sha(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def source(example_run: Path):
+    _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(example_run))
+    return splats
+
+
+@pytest.fixture(scope="module")
+def affine_cages(tmp_path_factory, source):
+    """A cube cage around the source and its image under an affine map (rotation + shear + shift)."""
+    import trimesh
+
+    lo, hi = source.means.amin(0).double(), source.means.amax(0).double()
+    center, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.3
+    box = trimesh.creation.box(extents=[2, 2, 2])
+    box = box.subdivide()
+    verts = torch.tensor(box.vertices) * half + center
+    faces = torch.tensor(box.faces)
+    ang = 0.4
+    rot = torch.tensor([[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]])
+    shear = torch.tensor([[1.0, 0.3, 0.0], [0.0, 1.4, 0.0], [0.1, 0.0, 0.8]])
+    a = (rot @ shear).double()
+    b = torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64)
+    folder = tmp_path_factory.mktemp("cages")
+    write_obj(folder / "src.obj", verts, faces)
+    write_obj(folder / "dst.obj", verts @ a.T + b, faces)
+    return folder / "src.obj", folder / "dst.obj", a, b, float(2 * half)
+
+
+def _run(args: list[str], capsys=None) -> int:
+    cmd = tyro.cli(DeformCommand, args=args)
+    return run_cli(cmd.main, verbose=False)
+
+
+def _latest_run(root: Path) -> Path:
+    configs = sorted(root.rglob("config.yml"))
+    assert configs, f"no run written under {root}"
+    return configs[-1]
+
+
+def test_affine_cage_through_cli_is_exact_on_disk(example_run, source, affine_cages, tmp_path):
+    src_cage, dst_cage, a, b, size = affine_cages
+    before = _sha(example_run.parent)
+    rc = _run(
+        ["--load-config", str(example_run), "--source-cage", str(src_cage), "--deformed-cage", str(dst_cage),
+         "--output-dir", str(tmp_path), "--timestamp", "affine", "--device", "cpu"]
+    )  # fmt: skip
+    assert rc == 0
+    assert _sha(example_run.parent) == before, "the source run was modified"
+    cfg = tmp_path / "example" / "cagegs" / "affine" / "config.yml"
+    assert cfg.is_file()
+    for name in ("cage_source.obj", "cage_deformed.obj", "deform_report.json"):
+        assert (cfg.parent / name).is_file()
+    ckpt = torch.load(find_latest_checkpoint(cfg), map_location="cpu", weights_only=True)
+    _, out, _ = load_splatfacto_checkpoint(find_latest_checkpoint(cfg))
+    assert ckpt["pipeline"]["_model.gauss_params.means"].dtype == torch.float32
+
+    mu = source.means.double() @ a.T + b
+    assert (out.means.double() - mu).abs().max() / size < 1e-4
+
+    cov_ref = a @ _cov(source.quats, source.scales) @ a.T
+    cov_out = _cov(out.quats, out.scales)
+    rel = (cov_out - cov_ref).norm(dim=(1, 2)) / cov_ref.norm(dim=(1, 2))
+    assert rel.max() < 2e-3
+
+    # SH: the rotated colour seen along R d equals the original seen along d (R = polar(A)).
+    u, _, vh = torch.linalg.svd(a)
+    r = u @ vh
+    d = torch.nn.functional.normalize(torch.randn(64, 3, dtype=torch.float64), dim=-1)
+    y_src = _sh_deg1_3(d)  # [P, 15]
+    y_dst = _sh_deg1_3(d @ r.T)
+    f_src = torch.einsum("pk,nkc->npc", y_src, source.features_rest.double())
+    f_dst = torch.einsum("pk,nkc->npc", y_dst, out.features_rest.double())
+    scale = source.features_rest.double().abs().amax().clamp(min=1e-12)
+    assert ((f_dst - f_src).abs().amax() / scale) < 2e-3
+    # Opacity and DC colour are untouched.
+    assert torch.equal(out.opacities, source.opacities)
+    assert torch.allclose(out.features_dc, source.features_dc, atol=1e-6)
+
+
+def test_interpolation_and_position_only(example_run, source, affine_cages, tmp_path):
+    src_cage, dst_cage, a, b, size = affine_cages
+    common = ["--load-config", str(example_run), "--source-cage", str(src_cage), "--deformed-cage",
+              str(dst_cage), "--output-dir", str(tmp_path), "--device", "cpu"]  # fmt: skip
+    assert _run(common + ["--timestamp", "half", "--interpolation", "0.5"]) == 0
+    assert _run(common + ["--timestamp", "zero", "--interpolation", "0"]) == 0
+    assert _run(common + ["--timestamp", "pos", "--covariance", "keep"]) == 0
+    assert _run(common + ["--timestamp", "plain", "--method", "splatfacto"]) == 0
+    root = tmp_path / "example"
+
+    def load(method: str, ts: str):
+        return load_splatfacto_checkpoint(find_latest_checkpoint(root / method / ts / "config.yml"))[1]
+
+    half, zero, pos = load("cagegs", "half"), load("cagegs", "zero"), load("cagegs", "pos")
+    mu1 = source.means.double() @ a.T + b
+    assert ((half.means.double() - 0.5 * (mu1 + source.means.double())).abs().max() / size) < 1e-4
+    assert ((zero.means - source.means).abs().max() / size) < 1e-5
+    assert torch.allclose(
+        _cov(zero.quats, zero.scales), _cov(source.quats, source.scales), rtol=1e-4, atol=1e-9
+    )
+    # position-only: centres move, rotations/scales/SH stay.
+    assert ((pos.means.double() - mu1).abs().max() / size) < 1e-4
+    assert torch.equal(pos.scales, source.scales)
+    assert torch.equal(pos.features_rest, source.features_rest)
+    # --method splatfacto: a plain splatfacto run.
+    text = (root / "splatfacto" / "plain" / "config.yml").read_text()
+    assert "SplatfactoModelConfig" in text and "CageGSModelConfig" not in text
+
+
+def test_load_ply_to_output_ply(tmp_path, source, affine_cages):
+    from cagegs_ns.io.ply import read_gaussian_ply, write_gaussian_ply
+
+    src_cage, dst_cage, a, b, size = affine_cages
+    ply = tmp_path / "in.ply"
+    write_gaussian_ply(ply, source)
+    out = tmp_path / "out.ply"
+    rc = _run(["--load-ply", str(ply), "--source-cage", str(src_cage), "--deformed-cage", str(dst_cage),
+               "--output-ply", str(out), "--device", "cpu"])  # fmt: skip
+    assert rc == 0
+    res = read_gaussian_ply(out)
+    assert ((res.means.double() - (source.means.double() @ a.T + b)).abs().max() / size) < 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# refusals: one line, exit 2, nothing written
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(tmp_path_factory, example_run):
+    d = tmp_path_factory.mktemp("bad")
+    (d / "garbage.yml").write_text("this: [is: not")
+    (d / "notns.yml").write_text("a: 1\n")
+    other = d / "nerfacto_run"
+    other.mkdir()
+    (other / "config.yml").write_text(
+        example_run.read_text().replace("SplatfactoModelConfig", "NerfactoModelConfig")
+    )
+    nockpt = d / "nockpt"
+    nockpt.mkdir()
+    (nockpt / "config.yml").write_text(example_run.read_text())
+    trunc = d / "trunc"
+    (trunc / "nerfstudio_models").mkdir(parents=True)
+    (trunc / "config.yml").write_text(example_run.read_text())
+    ck = find_latest_checkpoint(example_run).read_bytes()
+    (trunc / "nerfstudio_models" / "step-000000001.ckpt").write_bytes(ck[: len(ck) // 3])
+    (d / "empty.xyz").write_text("")
+    (d / "nan.xyz").write_text("0 0 0\nnan 1 2\n1 1 1\n")
+    (d / "one.xyz").write_text("1 2 3\n")
+    (d / "same.xyz").write_text("1 2 3\n" * 50)
+    (d / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")
+    (d / "open.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\n")
+    (d / "tet.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    (d / "tet5.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 1 1 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+    )
+    return d
+
+
+CASES = [
+    ("missing_config", ["--load-config", "{d}/nope/config.yml", "--target", "{d}/tet.obj"], "not found"),
+    ("garbage_config", ["--load-config", "{d}/garbage.yml", "--target", "{d}/tet.obj"], "not a readable"),
+    ("not_ns_config", ["--load-config", "{d}/notns.yml", "--target", "{d}/tet.obj"], "not a nerfstudio config"),
+    ("not_splatfacto", ["--load-config", "{d}/nerfacto_run/config.yml", "--target", "{d}/tet.obj"], "splatfacto"),
+    ("no_checkpoint", ["--load-config", "{d}/nockpt/config.yml", "--target", "{d}/tet.obj"], "checkpoint"),
+    ("truncated_ckpt", ["--load-config", "{d}/trunc/config.yml", "--target", "{d}/tet.obj"], "checkpoint"),
+    ("missing_target", ["--load-config", "{run}", "--target", "{d}/nope.obj"], "not found"),
+    ("empty_target", ["--load-config", "{run}", "--target", "{d}/empty.xyz"], ""),
+    ("nan_target", ["--load-config", "{run}", "--target", "{d}/nan.xyz"], ""),
+    ("one_point", ["--load-config", "{run}", "--target", "{d}/one.xyz"], ""),
+    ("all_equal", ["--load-config", "{run}", "--target", "{d}/same.xyz"], ""),
+    ("zero_area", ["--load-config", "{run}", "--target", "{d}/flat.obj"], ""),
+    ("open_cage", ["--load-config", "{run}", "--source-cage", "{d}/open.obj", "--deformed-cage", "{d}/open.obj"],
+     "closed"),
+    ("mismatch", ["--load-config", "{run}", "--source-cage", "{d}/tet.obj", "--deformed-cage", "{d}/tet5.obj"],
+     "must match"),
+    ("half_manual", ["--load-config", "{run}", "--source-cage", "{d}/tet.obj"], "both"),
+    ("nan_lambda", ["--load-config", "{run}", "--target", "{d}/tet.obj", "--interpolation", "nan"], "finite"),
+    ("no_target", ["--load-config", "{run}"], "nothing to deform"),
+    ("two_sources", ["--load-config", "{run}", "--load-ply", "{d}/x.ply", "--target", "{d}/tet.obj"], "exactly one"),
+    ("inside_source", ["--load-config", "{run}", "--target", "{d}/tet.obj", "--output-dir", "{rundir}/x"], "inside"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name,args,match", CASES, ids=[c[0] for c in CASES])
+def test_bad_inputs_are_one_clear_line(name, args, match, bad_inputs, example_run, tmp_path, capsys):
+    fmt = {"d": bad_inputs, "run": example_run, "rundir": example_run.parent}
+    args = [a.format(**fmt) for a in args]
+    if "--output-dir" not in args:
+        args += ["--output-dir", str(tmp_path / "out")]
+    before = _sha(example_run.parent)
+    rc = _run(args + ["--device", "cpu", "--learn.num-steps", "5"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith("error:"), err
+    assert "Traceback" not in err
+    assert match.lower() in err.lower(), err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("config.yml"))
+    assert _sha(example_run.parent) == before
+
+
+def test_subprocess_error_has_no_traceback(example_run, bad_inputs, tmp_path):
+    env = dict(os.environ)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cagegs_ns.cli.deform", "--load-config", str(example_run), "--target",
+         str(bad_inputs / "tet.obj"), "--interpolation", "nan", "--output-dir", str(tmp_path)],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("error:")
+
+
+def test_nonfinite_source_gaussians_are_left_untouched(example_run, source, affine_cages, tmp_path):
+    from cagegs_ns.io.ply import read_gaussian_ply, write_gaussian_ply
+
+    src_cage, dst_cage, a, b, size = affine_cages
+    bad = source.replace(means=source.means.clone(), scales=source.scales.clone())
+    bad.means[3] = float("nan")
+    bad.scales[7, 1] = float("inf")
+    ply = tmp_path / "bad.ply"
+    write_gaussian_ply(ply, bad)
+    out = tmp_path / "out.ply"
+    rc = _run(["--load-ply", str(ply), "--source-cage", str(src_cage), "--deformed-cage", str(dst_cage),
+               "--output-ply", str(out), "--device", "cpu"])  # fmt: skip
+    assert rc == 0
+    res = read_gaussian_ply(out)
+    assert torch.isnan(res.means[3]).all() or torch.equal(res.means[3], bad.means[3])
+    assert torch.equal(res.scales[7], bad.scales[7])
+    ok = torch.ones(source.num, dtype=torch.bool)
+    ok[[3, 7]] = False
+    assert torch.isfinite(res.means[ok]).all() and torch.isfinite(res.scales[ok]).all()
+
+
+def test_inverted_cage_warns_with_count(example_run, affine_cages, tmp_path, capsys):
+    src_cage, _, _, _, _ = affine_cages
+    from cagegs_ns.io.mesh import read_cage
+
+    c = read_cage(src_cage)
+    center = c.verts.mean(0)
+    mirrored = c.verts.clone()
+    mirrored[:, 0] = 2 * center[0] - mirrored[:, 0]  # a reflection: det J = -1 everywhere
+    write_obj(tmp_path / "mirror.obj", mirrored, c.faces)
+    rc = _run(["--load-config", str(example_run), "--source-cage", str(src_cage), "--deformed-cage",
+               str(tmp_path / "mirror.obj"), "--output-dir", str(tmp_path / "o"), "--device", "cpu"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "det J <= 0" in err and "2,000" in err
+    _, out, _ = load_splatfacto_checkpoint(find_latest_checkpoint(_latest_run(tmp_path / "o")))
+    assert torch.isfinite(out.scales).all() and torch.isfinite(out.quats).all()
