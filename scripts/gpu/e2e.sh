@@ -21,8 +21,19 @@ python3 -c "import torch, numpy; print('torch', torch.__version__, 'numpy', nump
 say "env ready"
 
 if [ ! -f /tmp/stage_gsplat.done ]; then
-  python3 -c "from gsplat.cuda._backend import _C; assert _C is not None; print('gsplat', _C)" 2>&1 | tail -3 | tee -a $LOG \
+  python3 -c "from gsplat.cuda._backend import _C; assert _C is not None; print('gsplat', _C)" > /tmp/gsplat_build.log 2>&1 \
     && touch /tmp/stage_gsplat.done
+  tail -3 /tmp/gsplat_build.log | tee -a $LOG
+  if [ ! -f /tmp/stage_gsplat.done ] && [ -f .gpudata/alt/gsplat-1.5.3-py3-none-any.whl ]; then
+    grep -m5 -i "error" /tmp/gsplat_build.log | tee -a $LOG
+    say "gsplat 1.4.0 did not build; trying gsplat 1.5.3"
+    rm -rf ~/.cache/torch_extensions
+    python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site .gpudata/alt/gsplat-1.5.3-py3-none-any.whl
+    python3 -c "from gsplat.cuda._backend import _C; assert _C is not None; print('gsplat', _C)" > /tmp/gsplat_build.log 2>&1 \
+      && touch /tmp/stage_gsplat.done
+    tail -3 /tmp/gsplat_build.log | tee -a $LOG
+  fi
+  [ -f /tmp/stage_gsplat.done ] || { say "gsplat unavailable: stopping"; exit 1; }
   SO=$(find ~/.cache/torch_extensions -name gsplat_cuda.so 2>/dev/null | head -1)
   if [ -n "$SO" ]; then cp "$SO" /tmp/g.so; strip --strip-debug /tmp/g.so 2>/dev/null; xz -T16 -6 -c /tmp/g.so > $OUT/gsplat_cuda.so.xz; fi
   say "gsplat ready"
@@ -77,8 +88,9 @@ if [ ! -f /tmp/stage_bench.done ]; then
   python3 benchmarks/bench_e2e.py --device cuda --config $SRC --target $K/known_target.npy --sampled 2>&1 | tail -4 | tee -a $LOG
   python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --sampled \
     --out benchmarks/results/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
-  python3 benchmarks/bench_deform.py --device cuda --n 200000 1000000 2>&1 | tail -12 | tee -a $LOG
+  python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled 2>&1 | tail -12 | tee -a $LOG
   python3 benchmarks/bench_slider.py --device cuda 2>&1 | tail -6 | tee -a $LOG
+  python3 scripts/gpu/silhouette.py $SRC benchmarks/results/silhouette_cuda.json --up z 2>&1 | tail -6 | tee -a $LOG
   touch /tmp/stage_bench.done
   say "benchmarked"
 fi
