@@ -23,12 +23,14 @@ _EPS_VERTEX = 1e-12
 _EPS_FACE = 1e-12
 _EPS_DEGENERATE = 1e-13
 
-DEFAULT_CHUNK_ELEMENTS = 131_072
+DEFAULT_CHUNK_ELEMENTS = 65_536
 """Default budget of (points × faces) pairs processed at once on CPU (cache-sized chunks are the
-fastest there); memory is ~60 × 8 bytes per pair, ~4× that while a Jacobian is taken."""
+fastest there); memory is ~60 × 8 bytes per pair, ~0.9 KB per pair while a Jacobian is taken."""
 
 CUDA_CHUNK_ELEMENTS = 8_388_608
-"""Budget of (points × faces) pairs per chunk on CUDA, where larger launches amortise overhead."""
+"""Budget of (points × faces) pairs per chunk on CUDA, where larger launches amortise overhead.
+Measured on an H100 (exact Jacobians of 200k points, 80 faces): 1M pairs 439 ms / 1.0 GB peak,
+8M pairs 251 ms / 7.3 GB, 16M pairs 234 ms / 13.8 GB."""
 
 
 def _norm3(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
@@ -191,7 +193,8 @@ def mean_value_coordinates_chunked(
     Returns the same ``phi`` [P, V] and ``wsum`` [P] in float64. For millions of points prefer
     consuming chunks directly (see ``cagegs_ns.ops.deform``), which never holds all of phi.
     """
-    verts = verts.to(torch.float64)
+    verts = verts.to(device=points.device, dtype=torch.float64)
+    faces = faces.to(points.device)
     phis, wsums = [], []
     budget = chunk_elements or default_chunk_elements(points.device)
     with torch.no_grad():

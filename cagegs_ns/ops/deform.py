@@ -1,0 +1,491 @@
+"""The deformation pipeline on tensors: MVC + Jacobian field, then the Gaussians at any λ.
+
+Two stages (DESIGN.md §4-7):
+
+1. :func:`compute_deformation` evaluates, once, the cage map at λ = 1 for every Gaussian centre:
+   deformed centres μ' and Jacobians J = dμ'/dμ (float64, in chunks; only [N, 3] + [N, 3, 3]
+   outputs are ever held).
+2. :func:`apply_deformation` gives the Gaussians at any λ without another MVC: MVC is linear in
+   the cage, so with C(λ) = λC' + (1-λ)C the map is μ(λ) = λμ' + (1-λ)μ with Jacobian
+   J(λ) = λJ + (1-λ)I, exactly. Covariances come from the SVD of J(λ)·R·S, SH colour is rotated by
+   the polar rotation of J(λ); opacities and features_dc are unchanged.
+
+:func:`apply_deformation_fast` is the same second stage in the working dtype (float32 on GPU) for
+the viewer's λ slider; :func:`deform_splats` runs both stages with timings.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from dataclasses import field as _dataclass_field
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from cagegs_ns.ops.covariance import (
+    DEFAULT_MIN_SCALE,
+    det3,
+    polar_rotation,
+    polar_rotation_fast,
+    update_covariance,
+    update_covariance_fast,
+)
+from cagegs_ns.ops.jacobian import Progress, exact_jacobian, sampled_jacobian
+from cagegs_ns.ops.mvc import chunk_slices, default_chunk_elements, mvc_unnormalised
+from cagegs_ns.ops.sh import NUM_DIRECTIONS, NUM_DIRECTIONS_FAST, rotate_sh
+from cagegs_ns.types import Cage, Splats
+
+FAST_CUDA_CHUNK = 1 << 20
+"""Gaussians per chunk of :func:`apply_deformation_fast` on CUDA (~1 KB of float32 temporaries each)."""
+
+_CHOICES = {
+    "jacobian": ("exact", "sampled"),
+    "covariance": ("jacobian", "keep"),
+    "outside": ("deform", "keep"),
+    "mode": ("cage", "bbox"),
+}
+
+
+@dataclass
+class DeformSettings:
+    """How Gaussians follow the cage."""
+
+    jacobian: Literal["exact", "sampled"] = "exact"
+    """'exact': J of every Gaussian by AD of the closed-form MVC; 'sampled': the paper's scheme (J at
+    `jacobian_samples` random Gaussians, nearest sample's J elsewhere), for comparisons."""
+    jacobian_samples: int = 10_000
+    """Sampled Gaussians of the 'sampled' scheme."""
+    jacobian_batch: int = 200
+    """Gaussians per autograd batch of the 'sampled' scheme."""
+    covariance: Literal["jacobian", "keep"] = "jacobian"
+    """'jacobian': Σ' = J Σ J^T via the SVD of J·R·S; 'keep': rotations and scales unchanged (a
+    position-only baseline as in NeuralCage/GSDeformer-style methods; set `rotate_sh` False too for a
+    strictly position-only result)."""
+    outside: Literal["deform", "keep"] = "deform"
+    """Gaussians outside the source cage: 'deform' extrapolates the MVC map, 'keep' leaves them as
+    they are (μ' = μ, J = I)."""
+    interpolation: float = 1.0
+    """λ of C(λ) = λC' + (1-λ)C used by `deform_splats` (0 = source, 1 = deformed; extrapolation is
+    allowed)."""
+    rotate_sh: bool = True
+    """Rotate view-dependent colour (SH degrees 1-3) by the polar rotation of J."""
+    chunk_elements: int | None = None
+    """Point-face pairs per MVC chunk (None: a device-dependent default)."""
+    gaussian_chunk: int = 32_768
+    """Gaussians per chunk of the float64 covariance/SH update (its temporaries take about 10 KB
+    per Gaussian, mostly the SH rotation's)."""
+    seed: int = 0
+    """Seed of the 'sampled' scheme's sample choice."""
+    mode: Literal["cage", "bbox"] = "cage"
+    """'cage': MVC map; 'bbox': baseline mapping the source cage's bounding box onto the deformed
+    cage's one by a per-axis scale and translation (J diagonal)."""
+    min_scale: float = DEFAULT_MIN_SCALE
+    """Absolute floor of the deformed scales (before the log)."""
+
+    def __post_init__(self) -> None:
+        for name, allowed in _CHOICES.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"DeformSettings.{name} must be one of {allowed}, got {value!r}")
+        _check_lambda(self.interpolation)
+        for name in ("jacobian_samples", "jacobian_batch", "gaussian_chunk"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DeformSettings.{name} must be >= 1, got {getattr(self, name)}")
+        if self.chunk_elements is not None and self.chunk_elements < 1:
+            raise ValueError(f"DeformSettings.chunk_elements must be >= 1 or None, got {self.chunk_elements}")
+        if not (self.min_scale > 0 and math.isfinite(self.min_scale)):
+            raise ValueError(f"DeformSettings.min_scale must be positive and finite, got {self.min_scale}")
+
+
+@dataclass
+class DeformField:
+    """The cage map at λ = 1 evaluated at every Gaussian centre.
+
+    Attributes:
+        deformed_means: [N, 3] float64 μ'.
+        jacobian: [N, 3, 3] float64 J = dμ'/dμ (``J[n, i, j] = dμ'_i/dμ_j``), always finite.
+        inside: [N] bool, the centre is inside the source cage (MVC W > 0; in 'bbox' mode: inside
+            the source cage's bounding box). False for non-finite centres.
+        finite: [N] bool, the source centre is finite (non-finite ones have μ' = μ, J = I).
+        stats: counts and timings (JSON-friendly).
+    """
+
+    deformed_means: Tensor
+    jacobian: Tensor
+    inside: Tensor
+    finite: Tensor
+    stats: dict[str, Any] = _dataclass_field(default_factory=dict)
+
+    @property
+    def num(self) -> int:
+        return int(self.deformed_means.shape[0])
+
+    @property
+    def num_outside(self) -> int:
+        """Finite centres outside the source cage."""
+        return int((self.finite & ~self.inside).sum())
+
+
+def _check_lambda(lam: float) -> float:
+    lam = float(lam)
+    if math.isnan(lam):
+        raise ValueError("interpolation λ is NaN")
+    if math.isinf(lam):
+        raise ValueError(f"interpolation λ must be finite, got {lam}")
+    return lam
+
+
+def _check_cages(cage_src: Cage, cage_dst: Cage) -> None:
+    if cage_dst.verts.shape != cage_src.verts.shape:
+        raise ValueError(
+            f"deformed cage has {tuple(cage_dst.verts.shape)} vertices, source cage has "
+            f"{tuple(cage_src.verts.shape)}"
+        )
+    if cage_dst.faces.shape != cage_src.faces.shape or not torch.equal(
+        cage_dst.faces.cpu(), cage_src.faces.cpu()
+    ):
+        raise ValueError("deformed cage must have the source cage's faces (same topology and vertex order)")
+    if cage_src.faces.shape[0] < 4:
+        raise ValueError(f"a closed cage needs at least 4 faces, got {cage_src.faces.shape[0]}")
+
+
+def interpolate_cage(cage_src: Cage, cage_dst: Cage, lam: float) -> Cage:
+    """Cage at λ: C(λ) = λC' + (1-λ)C (extrapolation allowed).
+
+    Args:
+        cage_src: source cage C [V, 3].
+        cage_dst: deformed cage C' with the same faces.
+        lam: λ, finite (NaN raises).
+
+    Returns:
+        Cage with vertices [V, 3] in the source's dtype and C's faces.
+    """
+    lam = _check_lambda(lam)
+    _check_cages(cage_src, cage_dst)
+    dst = cage_dst.verts.to(dtype=cage_src.verts.dtype, device=cage_src.verts.device)
+    return Cage(torch.lerp(cage_src.verts, dst, lam), cage_src.faces)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _bbox_field(means: Tensor, cage_src: Cage, cage_dst: Cage) -> tuple[Tensor, Tensor, Tensor]:
+    vs = cage_src.verts.detach().to(device=means.device, dtype=torch.float64)
+    vd = cage_dst.verts.detach().to(device=means.device, dtype=torch.float64)
+    lo, hi = vs.amin(0), vs.amax(0)
+    lo_d, hi_d = vd.amin(0), vd.amax(0)
+    extent = hi - lo
+    scale = torch.where(extent > 0, (hi_d - lo_d) / extent.clamp(min=1e-300), torch.ones_like(extent))
+    x = means.to(torch.float64)
+    deformed = lo_d + (x - lo) * scale
+    jac = torch.diag_embed(scale).expand(x.shape[0], 3, 3).clone()
+    inside = ((x >= lo) & (x <= hi)).all(-1)
+    return deformed, jac, inside
+
+
+def _mvc_means(
+    means: Tensor, cage_src: Cage, cage_dst: Cage, chunk_elements: int | None
+) -> tuple[Tensor, Tensor]:
+    """Deformed centres and W by chunked MVC (no gradients)."""
+    vs = cage_src.verts.detach().to(device=means.device, dtype=torch.float64)
+    disp = cage_dst.verts.detach().to(device=means.device, dtype=torch.float64) - vs
+    faces = cage_src.faces.to(means.device)
+    deformed = torch.empty(means.shape[0], 3, dtype=torch.float64, device=means.device)
+    wsum = torch.empty(means.shape[0], dtype=torch.float64, device=means.device)
+    budget = chunk_elements or default_chunk_elements(means.device)
+    with torch.no_grad():
+        for sl in chunk_slices(means.shape[0], faces.shape[0], budget):
+            x = means[sl].to(torch.float64)
+            finite = torch.isfinite(x).all(-1)
+            x = torch.where(finite[:, None], x, torch.zeros_like(x))
+            w, on_surface = mvc_unnormalised(x, vs, faces)
+            ws = w.sum(1)
+            safe = torch.where(ws.abs() > 1e-300, ws, torch.ones_like(ws))
+            deformed[sl] = x + (w / safe[:, None]) @ disp
+            wsum[sl] = torch.where(on_surface, torch.ones_like(ws), ws)
+    return deformed, wsum
+
+
+def compute_deformation(
+    means: Tensor,
+    cage_src: Cage,
+    cage_dst: Cage,
+    settings: DeformSettings | None = None,
+    progress: Progress | None = None,
+) -> DeformField:
+    """Deformed centres and Jacobians of every Gaussian at λ = 1.
+
+    Args:
+        means: [N, 3] source Gaussian centres (any float dtype and device; maths in float64).
+        cage_src: source cage C (outward winding) enclosing the Gaussians.
+        cage_dst: deformed cage C' (same faces and vertex order).
+        settings: jacobian scheme, outside policy, mode, chunking (defaults if None).
+        progress: optional ``progress(done, total)`` callback (exact scheme only).
+
+    Returns:
+        DeformField on ``means``' device. Non-finite centres are left untouched (μ' = μ, J = I) and
+        counted in ``stats['nonfinite_means']``; with ``outside='keep'``, centres outside the source
+        cage get μ' = μ and J = I.
+    """
+    settings = settings or DeformSettings()
+    if means.dim() != 2 or means.shape[1] != 3:
+        raise ValueError(f"means must have shape [N, 3], got {tuple(means.shape)}")
+    if not means.is_floating_point():
+        raise ValueError(f"means must be a floating-point tensor, got {means.dtype}")
+    _check_cages(cage_src, cage_dst)
+    device = means.device
+    means = means.detach()
+    finite = torch.isfinite(means).all(-1)
+    stats: dict[str, Any] = {"num": int(means.shape[0]), "mode": settings.mode, "jacobian": settings.jacobian}
+    _sync(device)
+    start = time.perf_counter()
+    if settings.mode == "bbox":
+        deformed, jac, inside = _bbox_field(means, cage_src, cage_dst)
+        stats["jacobian"] = "bbox"
+    elif settings.jacobian == "exact":
+        deformed, jac, wsum, num_fixed = exact_jacobian(
+            means, cage_src.verts, cage_dst.verts, cage_src.faces, settings.chunk_elements, progress
+        )
+        inside = wsum > 0
+        stats["surface_fixups"] = num_fixed
+    else:
+        deformed, wsum = _mvc_means(means, cage_src, cage_dst, settings.chunk_elements)
+        jac, sample_idx = sampled_jacobian(
+            means,
+            cage_src.verts,
+            cage_dst.verts,
+            cage_src.faces,
+            num_samples=settings.jacobian_samples,
+            batch_size=settings.jacobian_batch,
+            seed=settings.seed,
+        )
+        inside = wsum > 0
+        stats["jacobian_samples"] = int(sample_idx.numel())
+    x = means.to(torch.float64)
+    inside = inside & finite
+    keep = ~finite
+    if settings.outside == "keep":
+        keep = keep | ~inside
+    eye = torch.eye(3, dtype=torch.float64, device=device)
+    deformed = torch.where(keep[:, None], x, deformed)
+    jac = torch.where(keep[:, None, None], eye, jac)
+    _sync(device)
+    stats["seconds"] = time.perf_counter() - start
+    stats["nonfinite_means"] = int((~finite).sum())
+    stats["num_outside"] = int((finite & ~inside).sum())
+    return DeformField(deformed_means=deformed, jacobian=jac, inside=inside, finite=finite, stats=stats)
+
+
+def _check_field(splats: Splats, deformed_means: Tensor, jacobian: Tensor) -> None:
+    n = splats.num
+    if tuple(deformed_means.shape) != (n, 3):
+        raise ValueError(
+            f"deformed_means must have shape [N, 3] = {(n, 3)}, got {tuple(deformed_means.shape)}"
+        )
+    if tuple(jacobian.shape) != (n, 3, 3):
+        raise ValueError(f"jacobian must have shape [N, 3, 3] = {(n, 3, 3)}, got {tuple(jacobian.shape)}")
+
+
+def _finite_rows(splats: Splats) -> Tensor:
+    """[N] bool: every parameter of the Gaussian is finite."""
+    ok = torch.ones(splats.num, dtype=torch.bool, device=splats.means.device)
+    for t in splats.as_dict().values():
+        ok = ok & torch.isfinite(t.flatten(1)).all(-1)
+    return ok
+
+
+@torch.no_grad()
+def apply_deformation(
+    splats: Splats, field: DeformField, lam: float, settings: DeformSettings | None = None
+) -> tuple[Splats, dict[str, Any]]:
+    """Gaussians deformed by the cage at λ (float64 reference maths, input dtype out).
+
+    μ(λ) = λμ' + (1-λ)μ, J(λ) = λJ + (1-λ)I (exact: MVC is linear in the cage). Rotations and log
+    scales from the SVD of J(λ)·R·S (or kept), features_rest rotated by the polar rotation of J(λ)
+    (unless disabled or degree 0); opacities and features_dc unchanged. Gaussians with any
+    non-finite parameter are returned untouched.
+
+    Args:
+        splats: N source Gaussians.
+        field: the deformation of their centres from :func:`compute_deformation`.
+        lam: λ, finite (NaN raises); 1 gives the full deformation, 0 the source.
+        settings: covariance / SH options and chunking (defaults if None).
+
+    Returns:
+        splats: deformed Gaussians, same dtypes and device as the input.
+        stats: ``det_nonpositive`` (Gaussians with det J(λ) <= 0: a folded cage there),
+            ``nonfinite_inputs``, ``nonfinite_outputs`` (always 0 unless something is broken),
+            ``num_outside`` and ``fraction_outside`` (centres outside the source cage), ``lambda``.
+    """
+    settings = settings or DeformSettings()
+    lam = _check_lambda(lam)
+    _check_field(splats, field.deformed_means, field.jacobian)
+    n = splats.num
+    device = splats.means.device
+    f64 = torch.float64
+    eye = torch.eye(3, dtype=f64, device=device)
+    good_all = _finite_rows(splats)
+    means_out = torch.empty_like(splats.means)
+    quats_out = torch.empty_like(splats.quats)
+    scales_out = torch.empty_like(splats.scales)
+    rest_out = torch.empty_like(splats.features_rest)
+    det_nonpositive = 0
+    nonfinite_out = 0
+    for start in range(0, n, settings.gaussian_chunk):
+        sl = slice(start, min(n, start + settings.gaussian_chunk))
+        good = good_all[sl]
+        mu = splats.means[sl].to(f64)
+        mu_d = field.deformed_means[sl].to(device=device, dtype=f64)
+        jac = torch.lerp(
+            eye.expand_as(field.jacobian[sl]), field.jacobian[sl].to(device=device, dtype=f64), lam
+        )
+        means = torch.lerp(mu, mu_d, lam)
+        det_nonpositive += int((good & (det3(jac) <= 0)).sum())
+        quats, scales = splats.quats[sl].to(f64), splats.scales[sl].to(f64)
+        if settings.covariance == "jacobian":
+            quats, scales = update_covariance(quats, scales, jac, settings.min_scale)
+        rest = splats.features_rest[sl].to(f64)
+        if settings.rotate_sh and rest.shape[1] > 0:
+            rest = rotate_sh(rest, polar_rotation(jac), NUM_DIRECTIONS)
+        outs = (means, quats, scales, rest)
+        srcs = (splats.means[sl], splats.quats[sl], splats.scales[sl], splats.features_rest[sl])
+        dests = (means_out, quats_out, scales_out, rest_out)
+        for new, src, dest in zip(outs, srcs, dests, strict=True):
+            shape = (-1,) + (1,) * (src.dim() - 1)
+            value = torch.where(good.view(shape), new.to(src.dtype), src)
+            nonfinite_out += int((good & ~torch.isfinite(value.flatten(1)).all(-1)).sum())
+            dest[sl] = value
+    out = Splats(
+        means=means_out,
+        quats=quats_out,
+        scales=scales_out,
+        opacities=splats.opacities,
+        features_dc=splats.features_dc,
+        features_rest=rest_out,
+    )
+    num_outside = field.num_outside
+    stats = {
+        "lambda": lam,
+        "det_nonpositive": det_nonpositive,
+        "nonfinite_inputs": int((~good_all).sum()),
+        "nonfinite_outputs": nonfinite_out,
+        "num_outside": num_outside,
+        "fraction_outside": num_outside / n if n else 0.0,
+    }
+    return out, stats
+
+
+@torch.no_grad()
+def apply_deformation_fast(
+    splats: Splats,
+    deformed_means: Tensor,
+    jacobian: Tensor,
+    lam: float,
+    settings: DeformSettings | None = None,
+) -> Splats:
+    """:func:`apply_deformation` in the working dtype, for interactive λ (the viewer slider).
+
+    Same semantics; the maths runs in ``splats.means``' dtype (float32 on GPU): the covariance
+    update and the polar rotation use a branch-free batched Jacobi SVD, the SH rotation
+    12 sample directions. Accuracy in float32 (measured against the float64 path): relative scale
+    error ~2e-6 (also for Gaussians 1e6 times thinner than wide), covariance ~2e-6 relative,
+    rotations ~2e-6, SH coefficients ~1e-6; float64 inputs give ~1e-11. Speed (one H100, 1M
+    Gaussians, SH degree 3, float32): 49 ms (15 ms without the SH rotation).
+
+    Args:
+        splats: N source Gaussians (float32 or float64, any device).
+        deformed_means: [N, 3] μ' at λ = 1 (e.g. ``DeformField.deformed_means`` cast to float32).
+        jacobian: [N, 3, 3] J at λ = 1.
+        lam: λ, finite.
+        settings: uses ``covariance``, ``rotate_sh``, ``min_scale`` and, off CUDA, ``gaussian_chunk``
+            (on CUDA the chunk is :data:`FAST_CUDA_CHUNK`).
+
+    Returns:
+        Deformed Gaussians in the input's dtypes and device (non-finite Gaussians untouched).
+    """
+    settings = settings or DeformSettings()
+    lam = _check_lambda(lam)
+    _check_field(splats, deformed_means, jacobian)
+    n = splats.num
+    dtype = splats.means.dtype
+    device = splats.means.device
+    eye = torch.eye(3, dtype=dtype, device=device)
+    means_out = torch.lerp(splats.means, deformed_means.to(device=device, dtype=dtype), lam)
+    quats_out, scales_out, rest_out = splats.quats, splats.scales, splats.features_rest
+    do_cov = settings.covariance == "jacobian"
+    do_sh = settings.rotate_sh and splats.features_rest.shape[1] > 0
+    if do_cov:
+        quats_out, scales_out = torch.empty_like(splats.quats), torch.empty_like(splats.scales)
+    if do_sh:
+        rest_out = torch.empty_like(splats.features_rest)
+    chunk = FAST_CUDA_CHUNK if device.type == "cuda" else settings.gaussian_chunk
+    if do_cov or do_sh:
+        for start in range(0, n, chunk):
+            sl = slice(start, min(n, start + chunk))
+            jac = torch.lerp(
+                eye.expand(sl.stop - sl.start, 3, 3), jacobian[sl].to(device=device, dtype=dtype), lam
+            )
+            if do_cov:
+                q, s = update_covariance_fast(splats.quats[sl], splats.scales[sl], jac, settings.min_scale)
+                quats_out[sl] = q.to(splats.quats.dtype)
+                scales_out[sl] = s.to(splats.scales.dtype)
+            if do_sh:
+                rest_out[sl] = rotate_sh(
+                    splats.features_rest[sl], polar_rotation_fast(jac), NUM_DIRECTIONS_FAST
+                )
+    good = _finite_rows(splats)
+    if not bool(good.all()):
+        means_out = torch.where(good[:, None], means_out, splats.means)
+        quats_out = torch.where(good[:, None], quats_out, splats.quats)
+        scales_out = torch.where(good[:, None], scales_out, splats.scales)
+        rest_out = torch.where(good[:, None, None], rest_out, splats.features_rest)
+    return Splats(
+        means=means_out,
+        quats=quats_out,
+        scales=scales_out,
+        opacities=splats.opacities,
+        features_dc=splats.features_dc,
+        features_rest=rest_out,
+    )
+
+
+def deform_splats(
+    splats: Splats,
+    cage_src: Cage,
+    cage_dst: Cage,
+    settings: DeformSettings | None = None,
+    progress: Progress | None = None,
+) -> tuple[Splats, DeformField, dict[str, Any]]:
+    """Deform Gaussians by a cage pair at ``settings.interpolation`` (both stages, timed).
+
+    Args:
+        splats: N source Gaussians.
+        cage_src: source cage C enclosing them (outward winding).
+        cage_dst: deformed cage C' (same faces).
+        settings: options (defaults if None).
+        progress: optional ``progress(done, total)`` callback of the MVC/Jacobian stage.
+
+    Returns:
+        splats: the deformed Gaussians (input dtypes and device).
+        field: the λ = 1 deformation of the centres (reuse it for other λ).
+        stats: the field's and the update's stats, plus ``timings`` in seconds
+            (``mvc_jacobian``, ``covariance_sh``, ``total``).
+    """
+    settings = settings or DeformSettings()
+    device = splats.means.device
+    _sync(device)
+    t0 = time.perf_counter()
+    field_ = compute_deformation(splats.means, cage_src, cage_dst, settings, progress)
+    _sync(device)
+    t1 = time.perf_counter()
+    out, apply_stats = apply_deformation(splats, field_, settings.interpolation, settings)
+    _sync(device)
+    t2 = time.perf_counter()
+    stats = {**field_.stats, **apply_stats}
+    stats["timings"] = {"mvc_jacobian": t1 - t0, "covariance_sh": t2 - t1, "total": t2 - t0}
+    return out, field_, stats
