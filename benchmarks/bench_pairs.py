@@ -1,0 +1,179 @@
+"""Cage learning on every dev pair of ``pairs.json``, scored with that file's protocol.
+
+For each pair: the source mesh becomes a Splats model (``tests/helpers_mesh.mesh_to_splats``, 60k
+flat Gaussians; the donut pair reads its real 3DGS file), ``sample_source_points`` draws 30k
+opacity-weighted samples, the target gets 30k surface samples (seed 7), and ``learn_cages`` runs
+with default settings. The learned cage pair then deforms the protocol's own source samples
+(trimesh seed 0 / Gaussian means with sigmoid(opacity) > 0.3, numpy seed 0), which are compared
+with the protocol's target samples (seed 1) after up/yaw and bbox-diagonal normalisation.
+
+Run: ``python benchmarks/bench_pairs.py [--machine NAME] [--pairs 0,3] [--threads 2] [--device cpu]``.
+Writes ``benchmarks/results/pairs_<machine>.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
+
+from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
+from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points  # noqa: E402
+from cagegs_ns.ops.mvc import mean_value_coordinates_chunked  # noqa: E402
+from cagegs_ns.targets import apply_frame, load_target, sample_source_points  # noqa: E402
+
+DATA = REPO.parent / "shared" / "data"
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(device: torch.device) -> dict:
+    info = {
+        "cpu_model": cpu_model(),
+        "cpu_cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "load_average_1_5_15min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def machine_slug(device: torch.device) -> str:
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu-{cpu_model()}"
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def _diag_cd(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(chamfer_distance(normalise_points(a, "diagonal")[0], normalise_points(b, "diagonal")[0]))
+
+
+def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
+    t0 = time.perf_counter()
+    if pair["source"].endswith(".ply"):
+        from cagegs_ns.io.ply import read_gaussian_ply
+
+        splats = read_gaussian_ply(DATA / pair["source"])
+    else:
+        splats = mesh_to_splats(*load_mesh(DATA / pair["source"]), num=60000, seed=123)
+    learn_src = sample_source_points(splats, 30000, seed=0).numpy()
+    learn_src = torch.from_numpy(apply_frame(learn_src, None, up=pair["source_up"])[0])
+    frame = dict(up=pair["target_up"], yaw_deg=pair["target_yaw_deg"])
+    learn_tgt = load_target(DATA / pair["target"], num_samples=30000, seed=7, **frame).points
+    t_load = time.perf_counter() - t0
+
+    result = learn_cages(learn_src.to(device), learn_tgt.to(device), cfg, progress=False)
+
+    eval_src = load_target(DATA / pair["source"], num_samples=20000, seed=0, up=pair["source_up"]).points.to(
+        device
+    )
+    eval_tgt = load_target(DATA / pair["target"], num_samples=20000, seed=1, **frame).points.to(device)
+    phi, wsum = mean_value_coordinates_chunked(eval_src, result.cage_src.verts, result.cage_src.faces)
+    deformed = phi @ result.cage_dst.verts
+    return {
+        "pair": f"{pair['category']}: {Path(pair['source']).stem} -> {Path(pair['target']).stem}",
+        "cd_identity_baseline": pair["cd_identity_baseline"],
+        "cd_before": _diag_cd(eval_src, eval_tgt),
+        "cd_after": _diag_cd(deformed, eval_tgt),
+        "seconds_learn": result.timings["total"],
+        "seconds_load": t_load,
+        "ms_per_step": 1000 * result.timings["per_step"],
+        "outside_fraction": float((wsum <= 0).double().mean()),
+        "cd_normalised_before": result.chamfer_before,
+        "cd_normalised_after": result.chamfer_after,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--machine", default=None, help="name in the results file names (default: CPU/GPU model)"
+    )
+    parser.add_argument("--pairs", default=None, help="comma-separated pair indices (default: all)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--steps", type=int, default=None, help="override CageLearnConfig.num_steps")
+    args = parser.parse_args()
+
+    torch.set_num_threads(args.threads)
+    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    device = torch.device(args.device)
+    machine = args.machine or machine_slug(device)
+    cfg = CageLearnConfig(device=args.device)
+    if args.steps is not None:
+        cfg.num_steps = args.steps
+    pairs = json.loads((DATA / "pairs.json").read_text())["pairs"]
+    indices = [int(i) for i in args.pairs.split(",")] if args.pairs else list(range(len(pairs)))
+
+    rows = []
+    for i in indices:
+        row = {"index": i, **run_pair(pairs[i], cfg, device)}
+        row["ratio"] = row["cd_after"] / row["cd_identity_baseline"]
+        rows.append(row)
+        print(
+            f"{i:2d} {row['pair']:58s} base {row['cd_identity_baseline']:.5f} before {row['cd_before']:.5f} "
+            f"after {row['cd_after']:.5f} ({row['ratio']:.2f}x) {row['seconds_learn']:.1f}s",
+            flush=True,
+        )
+
+    out = REPO / "benchmarks" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "machine": machine,
+        **machine_info(device),
+        "load_average_1_5_15min": load_start,
+        "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "device": args.device,
+        "config": asdict(cfg),
+        "protocol": "pairs.json: sampling seeds 0/1, up/yaw, bbox-diagonal normalisation, squared-L2 Chamfer (sum of means)",
+    }
+    (out / f"pairs_{machine}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    lines = [
+        f"# Dev pairs — {machine} ({args.device}, {args.threads} threads, torch {torch.__version__})",
+        "",
+        f"Default `CageLearnConfig` ({cfg.num_steps} steps, batch {cfg.batch_size}). CD: pairs.json protocol.",
+        f"Load average (1/5/15 min) at start {meta['load_average_1_5_15min']}, at end {meta['load_average_at_end']}: "
+        "seconds on a shared machine are upper bounds.",
+        "",
+        "| # | pair | CD identity (pairs.json) | CD before (ours) | CD after | after / identity | seconds |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['index']} | {r['pair']} | {r['cd_identity_baseline']:.5f} | {r['cd_before']:.5f} | "
+            f"{r['cd_after']:.5f} | {r['ratio']:.2f} | {r['seconds_learn']:.1f} |"
+        )
+    if rows:
+        mean_ratio = sum(r["ratio"] for r in rows) / len(rows)
+        lines += ["", f"Mean after / identity: {mean_ratio:.2f}; worst: {max(r['ratio'] for r in rows):.2f}."]
+    (out / f"pairs_{machine}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,383 @@
+"""Learn a cage pair (C_s, C_s→t) that carries a source point set onto a target (DESIGN.md §4).
+
+The network of :mod:`cagegs_ns.cage.network` is optimised for one pair (no pre-training) with
+Adam on the losses of :mod:`cagegs_ns.cage.losses`. Learning happens in NeuralCage's normalised
+frame (each set centred on its bounding box and divided by its largest absolute coordinate); the
+cages are returned in the source's world frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import torch
+from torch import Tensor
+
+from cagegs_ns.cage import losses as L
+from cagegs_ns.cage.network import CageNetwork
+from cagegs_ns.cage.template import fit_template, resolve_template
+from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
+from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
+from cagegs_ns.types import Cage
+
+
+@dataclass
+class CageLearnConfig:
+    """Settings of per-pair cage learning."""
+
+    num_steps: int = 300
+    """Adam steps. Ours: tuned on the dev pairs for 10–40 s per pair on 2 CPU cores (NeuralCage
+    trains a dataset for 12 epochs instead; there is no per-pair count to inherit)."""
+    lr: float = 1e-3
+    """Adam learning rate of the encoder, merger and deformed-cage decoder (NeuralCage
+    ``option.py --lr`` default 0.001)."""
+    source_cage_lr_factor: float = 0.1
+    """Learning-rate factor of the source-cage decoder (NeuralCage ``cage_deformer_3d.py``:
+    ``nc_decoder`` at ``0.1 * opt.lr``)."""
+    warmup_fraction: float = 0.2
+    """Fraction of the steps during which the source cage and the encoder are frozen and only the
+    deformation is learned (NeuralCage ``--warmup_epochs`` 10 of ``--nepochs`` 50 = 0.2)."""
+    lr_decay_at: tuple[float, ...] = (0.8,)
+    """Fractions of the steps at which the learning rate is multiplied by ``lr_decay``. NeuralCage
+    uses ``StepLR(0.4 * nepochs, gamma=0.1)`` (drops at 40 % and 80 %); ours: one drop at 80 %,
+    because a few hundred per-pair steps need the full rate longer."""
+    lr_decay: float = 0.1
+    """Learning-rate factor at each ``lr_decay_at`` (NeuralCage: 0.1)."""
+    grad_clip_value: float | None = 0.1
+    """Per-element gradient clamp (NeuralCage ``clamp_gradient(net, 0.1)``); None disables it."""
+    batch_size: int = 1024
+    """Source and target points drawn per step. NeuralCage trains on 1024 points per shape
+    (readme ``--num_point 1024``)."""
+    encoder_points: int = 2048
+    """Points of each set fed to the encoder: one fixed subset for the whole run (ours; per-pair
+    optimisation gains nothing from re-drawing them, and a fixed input makes the returned cages
+    exactly the optimised ones)."""
+    bottleneck: int = 256
+    """Encoder code size b (NeuralCage readme ``--bottleneck_size 256``)."""
+    template: str = "icosphere42"
+    """Cage template: ``icosphere42`` (NeuralCage's 42-vertex / 80-face sphere), ``icosphere<N>``,
+    ``sphere<N>`` (Fibonacci, exactly N vertices) or a path to a closed mesh."""
+    margin: float = 0.1
+    """Relative clearance of the fitted template around the source samples (ours; NeuralCage
+    scales its unit template by 2 around shapes in [-1, 1]^3, which encloses a cube with ~3 %)."""
+    anisotropic_template: bool = False
+    """Stretch the template to the source's bounding-box aspect before fitting (ours)."""
+    chamfer_weight: float = L.NEURALCAGE_WEIGHTS["chamfer"]
+    """Weight of the Chamfer alignment loss (NeuralCage ``--loss CD``, ``--loss_weight`` 1)."""
+    mvc_weight: float = L.NEURALCAGE_WEIGHTS["mvc"]
+    """Weight of MVC positivity (NeuralCage readme ``--mvc_weight 0.1``)."""
+    normal_weight: float = L.NEURALCAGE_WEIGHTS["normal"]
+    """Weight of normal preservation (NeuralCage readme ``--snormal_weight 0.1``)."""
+    p2f_weight: float = L.NEURALCAGE_WEIGHTS["p2f"]
+    """Weight of the point-to-surface term (NeuralCage readme ``--p2f_weight 0.1``)."""
+    enclosure_weight: float = 10.0
+    """Weight of the enclosure term that keeps source samples inside C_s (ours: NeuralCage has no
+    such term; without it per-pair learning can pull C_s through thin parts, leaving samples
+    outside where MVC extrapolates). Only active while the source cage learns."""
+    enclosure_margin: float = 0.02
+    """Relative clearance the enclosure term asks for (samples within ``1 / (1 + m)`` of the way
+    from the centre to C_s are free)."""
+    ramp_shape_losses: bool = True
+    """Ramp the normal and p2f weights from a tenth to the full value over training (NeuralCage
+    ``linear_loss_weight``)."""
+    symmetry: str | None = None
+    """Mirror axis of the optional symmetry loss (``"x"``: the plane x = 0 of the normalised frame);
+    None disables it (NeuralCage enables it only for symmetric categories)."""
+    symmetry_weight: float = L.NEURALCAGE_WEIGHTS["symmetry"]
+    """Weight of the symmetry loss when enabled (NeuralCage readme ``--sym_weight 0.5``)."""
+    knn: int = L.NEURALCAGE_KNN
+    """Patch size of the normal and p2f terms (NeuralCage: 16)."""
+    eval_samples: int = 5000
+    """Points of each set used for the Chamfer before/after report (ours)."""
+    keep_target_scale: bool = False
+    """Give the deformed cage the target's size instead of the source's (centred where the source
+    was); the source cage always stays in the source's world frame."""
+    seed: int = 0
+    """Seed of the network initialisation and of the per-step subsets."""
+    device: str | None = None
+    """Torch device; None uses the device of the source points."""
+
+
+@dataclass
+class LearnedCages:
+    """Result of :func:`learn_cages`.
+
+    Attributes:
+        cage_src: C_s in the source's world frame.
+        cage_dst: C_s→t in the source's world frame (or with the target's scale, see
+            ``CageLearnConfig.keep_target_scale``); same faces and vertex order as cage_src.
+        losses: per step, the weighted loss terms and their sum (``"total"``).
+        chamfer_before: Chamfer distance of source vs target, normalised frame.
+        chamfer_after: Chamfer distance of deformed source vs target, normalised frame.
+        timings: seconds per stage (``setup``, ``learn``, ``eval``, ``total``).
+        source_center, source_scale, target_center, target_scale: the normalisations
+            (``normalised = (world - center) / scale``).
+        outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
+        config: the settings used, as a dict.
+    """
+
+    cage_src: Cage
+    cage_dst: Cage
+    losses: list[dict[str, float]]
+    chamfer_before: float
+    chamfer_after: float
+    timings: dict[str, float]
+    source_center: Tensor
+    source_scale: Tensor
+    target_center: Tensor
+    target_scale: Tensor
+    outside_fraction: float
+    config: dict = field(default_factory=dict)
+
+    def normalised_cages(self) -> tuple[Cage, Cage]:
+        """Both cages in the learning frame of the source."""
+        dst_scale = self.target_scale if self.config.get("keep_target_scale") else self.source_scale
+        src = (self.cage_src.verts - self.source_center) / self.source_scale
+        dst = (self.cage_dst.verts - self.source_center) / dst_scale
+        return Cage(src, self.cage_src.faces), Cage(dst, self.cage_dst.faces)
+
+
+def _check_points(points: Tensor, name: str) -> Tensor:
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape [P, 3], got {tuple(points.shape)}")
+    if points.shape[0] < 4:
+        raise ValueError(f"{name} needs at least 4 points, got {points.shape[0]}")
+    if not torch.isfinite(points).all():
+        raise ValueError(f"{name} contain non-finite coordinates")
+    return points.detach().to(torch.float64)
+
+
+def _subset(num: int, size: int, gen: torch.Generator, device: torch.device) -> Tensor:
+    if size >= num:
+        return torch.arange(num, device=device)
+    return torch.randperm(num, generator=gen, device="cpu")[:size].to(device)
+
+
+class _SilentBar:
+    """Stand-in for a rich progress bar when ``progress=False`` (rich is not imported)."""
+
+    def __enter__(self) -> _SilentBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def add_task(self, *args, **kwargs) -> int:
+        return 0
+
+    def update(self, *args, **kwargs) -> None:
+        return None
+
+
+def _progress_bar(enabled: bool):
+    if not enabled:
+        return _SilentBar()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("[bold]cage[/bold]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[terms]}"),
+    )
+
+
+def _loss_terms(
+    cfg: CageLearnConfig,
+    xs: Tensor,
+    xt: Tensor,
+    phi: Tensor,
+    cage_src: Tensor,
+    cage_dst: Tensor,
+    faces: Tensor,
+    frozen: bool,
+    progress: float,
+    normals: Tensor | None,
+) -> dict[str, Tensor]:
+    """The weighted loss terms of one step (normalised frame; the source bbox centre is 0)."""
+    deformed = phi @ cage_dst
+    terms: dict[str, Tensor] = {"chamfer": cfg.chamfer_weight * L.alignment_loss(deformed, xt)}
+    if not frozen and cfg.mvc_weight > 0:
+        terms["mvc"] = cfg.mvc_weight * L.mvc_positivity_loss(phi)
+    if not frozen and cfg.enclosure_weight > 0:
+        origin = torch.zeros(3, dtype=cage_src.dtype, device=cage_src.device)
+        terms["enclose"] = cfg.enclosure_weight * L.enclosure_loss(
+            xs, cage_src, faces, origin, cfg.enclosure_margin
+        )
+
+    def weight(w: float) -> float:
+        return L.ramp_weight(w, progress) if cfg.ramp_shape_losses else w
+
+    if cfg.normal_weight > 0 or cfg.p2f_weight > 0:
+        patches = L.source_patches(xs, cfg.knn)
+        if cfg.normal_weight > 0:
+            ref = patches if normals is None else replace(patches, normals=normals)
+            terms["normal"] = weight(cfg.normal_weight) * L.normal_loss(ref, deformed)
+        if cfg.p2f_weight > 0:
+            terms["p2f"] = weight(cfg.p2f_weight) * L.point_to_surface_loss(patches, deformed)
+    if cfg.symmetry is not None and cfg.symmetry_weight > 0:
+        sym = L.symmetry_loss(deformed, cfg.symmetry)
+        if not frozen:
+            sym = sym + L.symmetry_loss(cage_src, cfg.symmetry)
+        terms["sym"] = cfg.symmetry_weight * sym
+    return terms
+
+
+def learn_cages(
+    source_points: Tensor,
+    target_points: Tensor,
+    config: CageLearnConfig | None = None,
+    source_normals: Tensor | None = None,
+    progress: bool = True,
+) -> LearnedCages:
+    """Learn (C_s, C_s→t) for one source/target pair.
+
+    Args:
+        source_points: [P, 3] source samples in the source's world frame (e.g. from
+            ``cagegs_ns.targets.sample_source_points``).
+        target_points: [Q, 3] target samples, already brought into the source's orientation
+            (``cagegs_ns.targets.load_target`` with up / yaw / transform).
+        config: settings; defaults to ``CageLearnConfig()``.
+        source_normals: optional [P, 3] source normals (sign free), e.g. the shortest axes of
+            flat Gaussians. When given, the normal-preservation term compares the deformed
+            patches' PCA normals with them instead of with the source patches' PCA normals.
+        progress: show a rich progress bar with the loss terms.
+
+    Returns:
+        The cages in the source's world frame, the loss curve, the Chamfer distance before and
+        after (normalised frame) and timings.
+    """
+    cfg = config or CageLearnConfig()
+    t0 = time.perf_counter()
+    device = torch.device(cfg.device) if cfg.device else source_points.device
+    src_w = _check_points(source_points, "source points").to(device)
+    tgt_w = _check_points(target_points, "target points").to(device)
+    if source_normals is not None:
+        if source_normals.shape != source_points.shape:
+            raise ValueError(
+                f"source normals must have the shape of the source points {tuple(source_points.shape)}, "
+                f"got {tuple(source_normals.shape)}"
+            )
+        source_normals = torch.nn.functional.normalize(
+            source_normals.detach().to(device, torch.float64), dim=1
+        )
+    src, s_center, s_scale = normalise_points(src_w, "maxabs")
+    tgt, t_center, t_scale = normalise_points(tgt_w, "maxabs")
+
+    template = resolve_template(cfg.template).to(device)
+    c0 = fit_template(template, src, cfg.margin, anisotropic=cfg.anisotropic_template).to(device)
+    faces = c0.faces.to(device)
+
+    gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+    fork_devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=fork_devices):
+        torch.manual_seed(cfg.seed)
+        net = CageNetwork(c0.verts, cfg.bottleneck).to(device)
+
+    groups = [
+        {"params": list(net.encoder.parameters()), "lr": cfg.lr, "name": "encoder"},
+        {"params": list(net.merger.parameters()), "lr": cfg.lr, "name": "merger"},
+        {"params": list(net.deform_decoder.parameters()), "lr": cfg.lr, "name": "deform"},
+        {
+            "params": list(net.source_decoder.parameters()),
+            "lr": cfg.lr * cfg.source_cage_lr_factor,
+            "name": "source",
+        },
+    ]
+    base_lrs = [g["lr"] for g in groups]
+    optim = torch.optim.Adam(groups)
+    learn_source = cfg.source_cage_lr_factor > 0
+    warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
+
+    # Per-step source subsets come from a pool of 8 batches; while the source cage is frozen
+    # (warm-up) it is exactly C0, so the pool's coordinates are computed once.
+    pool_size = min(src.shape[0], 8 * cfg.batch_size)
+    pool_idx = _subset(src.shape[0], pool_size, gen, device)
+    pool = src[pool_idx]
+    pool_normals = None if source_normals is None else source_normals[pool_idx]
+    # The encoder sees one fixed subset of each set, so the network is a deterministic function
+    # of its weights and the cages returned are exactly the ones that were optimised.
+    enc_src = src[_subset(src.shape[0], cfg.encoder_points, gen, device)]
+    enc_tgt = tgt[_subset(tgt.shape[0], cfg.encoder_points, gen, device)]
+    phi_pool = None
+    if warmup_steps > 0:
+        phi_pool, _ = mean_value_coordinates_chunked(pool, c0.verts, faces, chunk_elements=1 << 19)
+    t_setup = time.perf_counter() - t0
+
+    history: list[dict[str, float]] = []
+    t1 = time.perf_counter()
+    with _progress_bar(progress) as bar:
+        task = bar.add_task("cage", total=cfg.num_steps, terms="")
+        for step in range(cfg.num_steps):
+            frac = step / max(1, cfg.num_steps)
+            decay = cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
+            frozen = step < warmup_steps
+            for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
+                g["lr"] = lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0)
+
+            bi = _subset(pool.shape[0], cfg.batch_size, gen, device)
+            ti = _subset(tgt.shape[0], cfg.batch_size, gen, device)
+            xs, xt = pool[bi], tgt[ti]
+            ns = None if pool_normals is None else pool_normals[bi]
+            cage_src, cage_dst = net(enc_src, enc_tgt)
+            if frozen and phi_pool is not None:
+                phi = phi_pool[bi]
+            else:
+                phi, _ = mean_value_coordinates(xs, cage_src, faces)
+
+            terms = _loss_terms(cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, frac, ns)
+            total = torch.stack([v.to(torch.float64) for v in terms.values()]).sum()
+
+            optim.zero_grad(set_to_none=True)
+            total.backward()
+            if cfg.grad_clip_value is not None:
+                torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
+            optim.step()
+
+            record = {k: float(v.detach()) for k, v in terms.items()}
+            record["total"] = float(total.detach())
+            history.append(record)
+            if progress:
+                text = " ".join(f"{k} {v:.3g}" for k, v in record.items())
+                bar.update(task, completed=step + 1, terms=text)
+    t_learn = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    with torch.no_grad():
+        cage_src, cage_dst = net(enc_src, enc_tgt)
+        cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
+        ei = _subset(src.shape[0], cfg.eval_samples, gen, device)
+        ej = _subset(tgt.shape[0], cfg.eval_samples, gen, device)
+        phi_e, w_e = mean_value_coordinates_chunked(src[ei], cage_src, faces, chunk_elements=1 << 19)
+        before = float(chamfer_distance(src[ei], tgt[ej]))
+        after = float(chamfer_distance(phi_e @ cage_dst, tgt[ej]))
+        outside = float((w_e <= 0).to(torch.float64).mean())
+    t_eval = time.perf_counter() - t2
+
+    dst_center, dst_scale = s_center, (t_scale if cfg.keep_target_scale else s_scale)
+    world_src = Cage(cage_src * s_scale + s_center, faces)
+    world_dst = Cage(cage_dst * dst_scale + dst_center, faces)
+    cfg_dict = asdict(cfg)
+    return LearnedCages(
+        cage_src=world_src,
+        cage_dst=world_dst,
+        losses=history,
+        chamfer_before=before,
+        chamfer_after=after,
+        timings={
+            "setup": t_setup,
+            "learn": t_learn,
+            "eval": t_eval,
+            "total": time.perf_counter() - t0,
+            "per_step": t_learn / max(1, cfg.num_steps),
+        },
+        source_center=s_center,
+        source_scale=s_scale,
+        target_center=t_center,
+        target_scale=t_scale,
+        outside_fraction=outside if math.isfinite(outside) else 1.0,
+        config=cfg_dict,
+    )

@@ -1,0 +1,525 @@
+"""Target shapes (DESIGN.md §9) and source samples for cage learning.
+
+``load_target`` reads a mesh, a point cloud or a 3DGS model and returns surface samples, brought
+into a y-up frame and turned about +y like ``pairs.json``'s protocol:
+
+- up axis: a file whose up axis is ``"z"`` is rotated by (x, y, z) → (x, z, -y); the other axes use
+  the analogous quarter/half turns (see ``UP_ROTATIONS``);
+- yaw about +y by θ: (x, z) → (x cos θ + z sin θ, -x sin θ + z cos θ), y unchanged;
+- then an optional 4×4 transform (applied last, to homogeneous column vectors).
+
+The kind of file is found from its content (magic bytes, PLY header, text structure), so a mesh
+saved with a wrong extension still loads; the extension is only a fallback.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cagegs_ns.types import Splats
+
+TargetKind = Literal["mesh", "points", "gaussians"]
+
+UP_ROTATIONS: dict[str, np.ndarray] = {
+    "y": np.eye(3),
+    "z": np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float64),  # (x, y, z) -> (x, z, -y)
+    "-z": np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=np.float64),  # (x, y, z) -> (x, -z, y)
+    "x": np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=np.float64),  # (x, y, z) -> (-y, x, z)
+    "-x": np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]], dtype=np.float64),  # (x, y, z) -> (y, -x, z)
+    "-y": np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], dtype=np.float64),  # (x, y, z) -> (x, -y, -z)
+}
+"""Rotations (applied as ``R @ p``) taking a file's up axis to +y; proper rotations (det +1)."""
+
+DEFAULT_MIN_OPACITY = 0.3
+"""Opacity threshold for 3DGS targets: keep Gaussians with sigmoid(opacity) > 0.3 (the protocol's)."""
+
+_MESH_FORMATS = ("obj", "ply", "stl", "off", "glb", "gltf")
+
+
+@dataclass
+class TargetShape:
+    """Samples of a target, in the frame the options asked for.
+
+    Attributes:
+        points: [P, 3] float64 samples.
+        normals: [P, 3] float64 unit normals (meshes: the sampled face's normal; point clouds
+            with nx, ny, nz), or None.
+        kind: ``"mesh"``, ``"points"`` or ``"gaussians"``.
+        path: the file read.
+    """
+
+    points: Tensor
+    normals: Tensor | None
+    kind: str
+    path: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# frames
+# --------------------------------------------------------------------------------------------------
+
+
+def up_rotation(up: str | None) -> np.ndarray:
+    """[3, 3] rotation taking the given up axis to +y (identity for None or ``"y"``)."""
+    if up is None:
+        return np.eye(3)
+    key = up.strip().lower().lstrip("+")
+    if key not in UP_ROTATIONS:
+        raise ValueError(f"up must be one of {sorted(UP_ROTATIONS)} or None, got {up!r}")
+    return UP_ROTATIONS[key]
+
+
+def yaw_rotation(yaw_deg: float) -> np.ndarray:
+    """[3, 3] rotation about +y: (x, z) → (x cos θ + z sin θ, -x sin θ + z cos θ)."""
+    t = math.radians(float(yaw_deg))
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float64)
+
+
+def _check_transform(transform) -> np.ndarray:
+    m = np.asarray(transform.detach().cpu() if isinstance(transform, Tensor) else transform, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"transform must be a 4x4 matrix, got shape {m.shape}")
+    if not np.isfinite(m).all():
+        raise ValueError("transform contains non-finite values")
+    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
+        raise ValueError(f"transform must be affine (last row 0 0 0 1), got last row {m[3].tolist()}")
+    if abs(np.linalg.det(m[:3, :3])) < 1e-12:
+        raise ValueError("transform is singular (its 3x3 part has zero determinant)")
+    return m
+
+
+def apply_frame(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    up: str | None = None,
+    yaw_deg: float = 0.0,
+    transform=None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Apply up-axis conversion, then yaw about +y, then a 4×4 transform.
+
+    Args:
+        points: [P, 3] points.
+        normals: [P, 3] normals or None (transformed by the inverse transpose, renormalised).
+        up: the file's up axis (see ``UP_ROTATIONS``), None for y-up.
+        yaw_deg: rotation about +y in degrees.
+        transform: optional 4×4 affine matrix applied last.
+    """
+    rot = yaw_rotation(yaw_deg) @ up_rotation(up)
+    lin, shift = rot, np.zeros(3)
+    if transform is not None:
+        m = _check_transform(transform)
+        lin, shift = m[:3, :3] @ rot, m[:3, 3]
+    out = points @ lin.T + shift
+    if normals is not None:
+        n = normals @ np.linalg.inv(lin)  # (lin^-T n) as rows
+        normals = n / np.clip(np.linalg.norm(n, axis=1, keepdims=True), 1e-300, None)
+    return out, normals
+
+
+# --------------------------------------------------------------------------------------------------
+# detecting the kind of file
+# --------------------------------------------------------------------------------------------------
+
+_OFF_MAGIC = re.compile(rb"^\s*(ST)?(C)?(N)?(4)?(n)?OFF\b")
+_NUM_ROW = re.compile(
+    r"^\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?([\s,;]+[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?){2,}\s*$"
+)
+
+
+def _first_content_line(text: str) -> str:
+    for line in text.splitlines():
+        s = line.strip()
+        if s and not s.startswith(("#", "//", "%")):
+            return s
+    return ""
+
+
+def detect_target(path: str | os.PathLike) -> tuple[TargetKind, str]:
+    """Find what a target file holds from its content.
+
+    Args:
+        path: a file, or a splatfacto run folder holding config.yml.
+
+    Returns:
+        (kind, fmt): kind is ``"mesh"``, ``"points"`` or ``"gaussians"``; fmt is how to read it
+        (``obj ply stl off glb gltf`` for trimesh, ``npy``, ``xyz``, ``ply_points``, ``obj_points``,
+        ``gaussian_ply`` or ``splatfacto``).
+
+    Raises:
+        ValueError: missing or empty file, or content that is none of the supported kinds.
+    """
+    path = Path(path)
+    if path.is_dir():
+        if (path / "config.yml").is_file():
+            return "gaussians", "splatfacto"
+        raise ValueError(f"target folder {path} holds no config.yml (expected a splatfacto run)")
+    if not path.exists():
+        raise ValueError(f"target file not found: {path}")
+    if path.stat().st_size == 0:
+        raise ValueError(f"target file is empty: {path}")
+    with open(path, "rb") as f:
+        head = f.read(4096)
+
+    if head.startswith(b"ply"):
+        from cagegs_ns.io.ply import ply_kind
+
+        kind = ply_kind(path)
+        if kind in ("gaussian", "compressed_gaussian"):
+            return "gaussians", "gaussian_ply"
+        return ("mesh", "ply") if kind == "mesh" else ("points", "ply_points")
+    if head.startswith(b"\x93NUMPY"):
+        return "points", "npy"
+    if head.startswith(b"glTF"):
+        return "mesh", "glb"
+    if _OFF_MAGIC.match(head):
+        return "mesh", "off"
+    size = path.stat().st_size
+    if len(head) >= 84 and not head.lstrip().startswith(b"solid"):
+        n_tri = int(np.frombuffer(head[80:84], dtype="<u4")[0])
+        if size == 84 + 50 * n_tri:
+            return "mesh", "stl"
+
+    if b"\x00" in head:
+        raise ValueError(f"cannot tell what {path} holds: binary content with no known signature")
+    text = head.decode("utf-8", errors="replace")
+    stripped = text.lstrip()
+    if stripped.startswith("solid") and "facet" in text:
+        return "mesh", "stl"
+    if stripped.startswith("{") and '"asset"' in text:
+        return "mesh", "gltf"
+    if "!!python/object:nerfstudio" in text or re.search(r"^method_name:\s*\S*splatfacto", text, re.M):
+        return "gaussians", "splatfacto"
+    if re.search(r"^\s*v\s+[-+.\d]", text, re.M):
+        with open(path, "rb") as f:
+            has_faces = re.search(rb"^\s*f\s+\d", f.read(), re.M) is not None
+        return ("mesh", "obj") if has_faces else ("points", "obj_points")
+    if _NUM_ROW.match(_first_content_line(text)):
+        return "points", "xyz"
+
+    ext = path.suffix.lower().lstrip(".")
+    if ext in _MESH_FORMATS:
+        return "mesh", ext
+    raise ValueError(
+        f"cannot tell what {path} holds: not a mesh (obj/ply/stl/off/glb), point cloud (ply/xyz/txt/npy) "
+        "or Gaussian splat (3DGS ply, splatfacto config.yml)"
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# reading
+# --------------------------------------------------------------------------------------------------
+
+
+def _check_finite_and_spread(points: np.ndarray, what: str) -> None:
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{what}: expected [P, 3] coordinates, got shape {points.shape}")
+    if points.shape[0] == 0:
+        raise ValueError(f"{what}: no points")
+    bad = int((~np.isfinite(points)).any(1).sum())
+    if bad:
+        raise ValueError(f"{what}: {bad} of {points.shape[0]} points have NaN or infinite coordinates")
+    if points.shape[0] == 1:
+        raise ValueError(f"{what}: only one point; a target needs a spatial extent")
+    extent = float((points.max(0) - points.min(0)).max())
+    if extent <= 1e-12 * max(1.0, float(np.abs(points).max())):
+        raise ValueError(f"{what}: all points are equal (zero extent); a target needs a spatial extent")
+
+
+def _load_trimesh(path: Path, fmt: str):
+    import trimesh
+
+    ext = path.suffix.lower().lstrip(".")
+    try:
+        if ext == fmt or (fmt == "glb" and ext == "gltf"):
+            loaded = trimesh.load(str(path))
+        else:
+            with open(path, "rb") as f:
+                loaded = trimesh.load(f, file_type=fmt)
+    except Exception as e:  # trimesh raises many kinds of errors for broken files
+        raise ValueError(f"{path}: could not read as {fmt} mesh ({type(e).__name__}: {e})") from e
+    if isinstance(loaded, trimesh.Scene):
+        if not loaded.geometry:
+            raise ValueError(f"{path}: the {fmt} scene holds no geometry")
+        to_mesh = getattr(loaded, "to_mesh", None)
+        loaded = to_mesh() if to_mesh is not None else loaded.dump(concatenate=True)
+    return loaded
+
+
+def _sample_mesh(mesh, path: Path, num_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    _check_finite_and_spread(verts, f"target mesh {path}")
+    area = float(mesh.area)
+    diag = float(np.linalg.norm(verts.max(0) - verts.min(0)))
+    if not area > 1e-14 * diag * diag:
+        raise ValueError(
+            f"target mesh {path}: zero surface area (all {len(mesh.faces)} faces are degenerate)"
+        )
+    points, face_idx = trimesh.sample.sample_surface(mesh, num_samples, seed=seed)
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)[face_idx]
+    return np.asarray(points, dtype=np.float64), normals
+
+
+def _subsample(n: int, num_samples: int | None, seed: int) -> np.ndarray | None:
+    if num_samples is None or n <= num_samples:
+        return None
+    return np.random.default_rng(seed).choice(n, num_samples, replace=False)
+
+
+def _read_points(path: Path, fmt: str) -> tuple[np.ndarray, np.ndarray | None]:
+    normals = None
+    if fmt == "npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except Exception as e:
+            raise ValueError(f"{path}: unreadable .npy file ({e})") from e
+        if arr.ndim != 2 or arr.shape[1] < 3:
+            raise ValueError(f"{path}: .npy point cloud must have shape [P, >=3], got {arr.shape}")
+        pts = np.asarray(arr[:, :3], dtype=np.float64)
+    elif fmt == "xyz":
+        pts = None
+        for delimiter in (None, ",", ";"):
+            try:
+                arr = np.loadtxt(path, comments=("#", "//", "%"), delimiter=delimiter, ndmin=2)
+                break
+            except ValueError:
+                continue
+        else:
+            raise ValueError(f"{path}: could not parse as a text point cloud (rows of x y z ...)")
+        if arr.shape[1] < 3:
+            raise ValueError(f"{path}: text point cloud rows need at least 3 columns, got {arr.shape[1]}")
+        pts = np.asarray(arr[:, :3], dtype=np.float64)
+    elif fmt == "ply_points":
+        from plyfile import PlyData
+
+        vertex = PlyData.read(str(path))["vertex"]
+        names = vertex.data.dtype.names
+        pts = np.stack([np.asarray(vertex[c], dtype=np.float64) for c in ("x", "y", "z")], 1)
+        if all(c in names for c in ("nx", "ny", "nz")):
+            normals = np.stack([np.asarray(vertex[c], dtype=np.float64) for c in ("nx", "ny", "nz")], 1)
+    elif fmt == "obj_points":
+        rows = []
+        with open(path, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("v "):
+                    rows.append([float(x) for x in line.split()[1:4]])
+        pts = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+    else:
+        mesh = _load_trimesh(path, fmt)
+        pts = np.asarray(mesh.vertices, dtype=np.float64)
+    return pts, normals
+
+
+def _read_gaussians(path: Path, fmt: str) -> Splats:
+    if fmt == "splatfacto":
+        from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+
+        config = path / "config.yml" if path.is_dir() else path
+        try:
+            ckpt_path = find_latest_checkpoint(config)
+        except FileNotFoundError as e:
+            raise ValueError(f"target splatfacto run {config}: {e}") from e
+        _, splats, _ = load_splatfacto_checkpoint(ckpt_path)
+        return splats
+    from cagegs_ns.io.ply import read_gaussian_ply
+
+    return read_gaussian_ply(path)
+
+
+def gaussian_points(
+    splats: Splats,
+    num_samples: int | None,
+    seed: int,
+    min_opacity: float = DEFAULT_MIN_OPACITY,
+    what: str = "target",
+) -> np.ndarray:
+    """Means of the Gaussians with sigmoid(opacity) > min_opacity, ``num_samples`` drawn at random.
+
+    Draws with ``numpy.random.default_rng(seed).choice(n, num_samples, replace=False)`` as the
+    ``pairs.json`` protocol does; Gaussians with non-finite means or opacities are dropped first.
+    """
+    means = splats.means.detach().cpu().to(torch.float64).numpy()
+    opac = splats.opacities.detach().cpu().to(torch.float64).numpy()[:, 0]
+    finite = np.isfinite(means).all(1) & np.isfinite(opac)
+    keep = finite & (1.0 / (1.0 + np.exp(-np.clip(opac, -700, 700))) > min_opacity)
+    if splats.num == 0:
+        raise ValueError(f"{what}: the Gaussian model is empty")
+    if not keep.any():
+        raise ValueError(
+            f"{what}: no Gaussian has sigmoid(opacity) > {min_opacity} ({splats.num} Gaussians, {int(finite.sum())} finite)"
+        )
+    pts = means[keep]
+    sel = _subsample(pts.shape[0], num_samples, seed)
+    return pts if sel is None else pts[sel]
+
+
+def load_target(
+    path: str | os.PathLike,
+    target_type: Literal["auto", "mesh", "points", "gaussians"] = "auto",
+    num_samples: int | None = 30000,
+    up: str | None = None,
+    yaw_deg: float = 0.0,
+    transform=None,
+    seed: int = 0,
+    min_opacity: float = DEFAULT_MIN_OPACITY,
+) -> TargetShape:
+    """Read a target shape and sample it.
+
+    Args:
+        path: a mesh (.obj .ply .stl .off .glb/.gltf), a point cloud (.ply without faces, .xyz /
+            .txt rows, .npy [P, >=3]), a 3DGS model (.ply with Gaussian properties, plain or
+            compressed) or a splatfacto run (its config.yml or its folder). The kind is found from
+            the content (see :func:`detect_target`).
+        target_type: ``"auto"`` or a forced kind (``"points"`` on a mesh uses its vertices).
+        num_samples: samples to return. Meshes: area-weighted surface samples
+            (``trimesh.sample.sample_surface(mesh, num_samples, seed=seed)``); point clouds and
+            3DGS: a random subset without replacement (``numpy.random.default_rng(seed)``), or all
+            points when there are fewer (None: all points; meshes need a count).
+        up: the file's up axis (``"y"``, ``"z"``, ``"-z"``, ``"x"``, ...); converted to +y.
+        yaw_deg: rotation about +y after the up conversion, in degrees.
+        transform: optional 4×4 affine matrix (numpy, torch or nested lists) applied last.
+        seed: sampling seed.
+        min_opacity: 3DGS only: keep Gaussians with sigmoid(opacity) > min_opacity.
+
+    Returns:
+        A :class:`TargetShape` (float64 CPU tensors).
+
+    Raises:
+        ValueError: missing or empty file, unknown content, no points, NaN/inf coordinates, a
+            single point, all points equal, a zero-area mesh, or bad options. Checked before
+            sampling.
+    """
+    if target_type not in ("auto", "mesh", "points", "gaussians"):
+        raise ValueError(f"target_type must be 'auto', 'mesh', 'points' or 'gaussians', got {target_type!r}")
+    if num_samples is not None and num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    up_rotation(up)
+    if transform is not None:
+        _check_transform(transform)
+    path = Path(path)
+    kind, fmt = detect_target(path)
+
+    wanted = kind if target_type == "auto" else target_type
+    if wanted == "gaussians" and kind != "gaussians":
+        raise ValueError(f"{path} holds a {kind}, not a Gaussian splat model")
+    if wanted == "mesh" and kind != "mesh":
+        raise ValueError(
+            f"{path} holds {'a point cloud (no faces)' if kind == 'points' else 'a Gaussian splat model'}, not a mesh"
+        )
+
+    normals: np.ndarray | None = None
+    if kind == "gaussians":
+        # As points: every finite mean; as Gaussians: the opacity-filtered means.
+        splats = _read_gaussians(path, fmt)
+        threshold = min_opacity if wanted == "gaussians" else -1.0
+        points = gaussian_points(splats, num_samples, seed, threshold, what=f"target {path}")
+        _check_finite_and_spread(points, f"target {path}")
+    elif wanted == "mesh":
+        if num_samples is None:
+            raise ValueError("num_samples must be set for a mesh target")
+        mesh = _load_trimesh(path, fmt)
+        if len(getattr(mesh, "faces", ())) == 0:
+            raise ValueError(f"target mesh {path} has no faces")
+        points, normals = _sample_mesh(mesh, path, num_samples, seed)
+    else:
+        points, normals = _read_points(path, fmt)
+        _check_finite_and_spread(points, f"target point cloud {path}")
+        sel = _subsample(points.shape[0], num_samples, seed)
+        if sel is not None:
+            points = points[sel]
+            normals = None if normals is None else normals[sel]
+    out_kind = wanted
+
+    points, normals = apply_frame(points, normals, up, yaw_deg, transform)
+    return TargetShape(
+        points=torch.from_numpy(np.ascontiguousarray(points, dtype=np.float64)),
+        normals=None
+        if normals is None
+        else torch.from_numpy(np.ascontiguousarray(normals, dtype=np.float64)),
+        kind=out_kind,
+        path=path,
+    )
+
+
+def sample_source_points(
+    splats: Splats,
+    num_samples: int = 30000,
+    crop_box=None,
+    seed: int = 0,
+    min_opacity: float = 0.0,
+) -> Tensor:
+    """Opacity-weighted samples of a splat model's means, for cage learning.
+
+    Gaussians are drawn without replacement with probability proportional to sigmoid(opacity)
+    (Efraimidis–Spirakis keys, exact for weighted sampling without replacement), so
+    near-transparent floaters rarely shape the cage. When fewer candidates than ``num_samples``
+    remain, all of them are returned.
+
+    Args:
+        splats: the source model.
+        num_samples: points to return.
+        crop_box: optional ``(min_xyz, max_xyz)`` (two length-3 sequences or a [2, 3] tensor):
+            only Gaussians inside it are sampled, so a scene with background deforms only the
+            object.
+        seed: seed of the torch generator used for the draw.
+        min_opacity: additionally drop Gaussians with sigmoid(opacity) <= min_opacity.
+
+    Returns:
+        [P, 3] float64 points on the splats' device.
+
+    Raises:
+        ValueError: no finite Gaussian, nothing inside the crop box, all samples equal.
+    """
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    means = splats.means.detach()
+    opac = splats.opacities.detach()[:, 0].to(torch.float64)
+    keep = torch.isfinite(means).all(1) & torch.isfinite(opac)
+    if splats.num == 0 or not bool(keep.any()):
+        raise ValueError(
+            f"source splats have no Gaussian with finite mean and opacity ({splats.num} Gaussians)"
+        )
+    if crop_box is not None:
+        box = torch.as_tensor(
+            np.asarray([np.asarray(b, dtype=np.float64) for b in crop_box])
+            if not isinstance(crop_box, Tensor)
+            else crop_box.detach().cpu().to(torch.float64).numpy(),
+            dtype=torch.float64,
+        )
+        if box.shape != (2, 3) or not torch.isfinite(box).all():
+            raise ValueError(
+                f"crop_box must be (min_xyz, max_xyz) with 3 finite values each, got shape {tuple(box.shape)}"
+            )
+        if bool((box[0] > box[1]).any()):
+            raise ValueError(f"crop_box min {box[0].tolist()} exceeds max {box[1].tolist()}")
+        box = box.to(means.device)
+        m64 = means.to(torch.float64)
+        inside = ((m64 >= box[0]) & (m64 <= box[1])).all(1)
+        keep = keep & inside
+        if not bool(keep.any()):
+            raise ValueError(f"no source Gaussian lies inside the crop box {box.tolist()}")
+    prob = torch.sigmoid(opac)
+    keep = keep & (prob > min_opacity)
+    if not bool(keep.any()):
+        raise ValueError(f"no source Gaussian has sigmoid(opacity) > {min_opacity}")
+    cand = torch.nonzero(keep).squeeze(1)
+    if cand.numel() > num_samples:
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        u = torch.rand(cand.numel(), generator=gen, dtype=torch.float64).to(means.device)
+        keys = torch.log(prob[cand].clamp(min=1e-300)) - torch.log(-torch.log(u.clamp(min=1e-300)))
+        cand = cand[torch.topk(keys, num_samples).indices]
+        cand = torch.sort(cand).values
+    points = means[cand].to(torch.float64)
+    _check_finite_and_spread(points.cpu().numpy(), "source samples")
+    return points

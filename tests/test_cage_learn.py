@@ -1,0 +1,465 @@
+"""Cage templates, the NeuralCage-style network, its losses and per-pair learning."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cagegs_ns.cage import losses as L
+from cagegs_ns.cage.learn import CageLearnConfig, learn_cages
+from cagegs_ns.cage.network import CageNetwork
+from cagegs_ns.cage.template import (
+    fibonacci_sphere,
+    fit_template,
+    icosphere,
+    is_convex,
+    load_template,
+    radial_gauge,
+    resolve_template,
+    signed_volume,
+)
+from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
+from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
+from cagegs_ns.types import Cage
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(autouse=True)
+def _two_threads():
+    old = torch.get_num_threads()
+    torch.set_num_threads(min(old, 2))
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> torch.device:
+    return torch.device(request.param)
+
+
+def _edges_ok(cage: Cage) -> bool:
+    """Closed 2-manifold with consistent winding: every directed edge once, its reverse once."""
+    f = cage.faces.tolist()
+    directed = [(a, b) for t in f for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))]
+    s = set(directed)
+    return len(s) == len(directed) and all((b, a) in s for a, b in directed)
+
+
+def _blob(n: int, seed: int = 0, aspect=(1.0, 0.6, 0.4)) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    p = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    p = p / p.norm(dim=1, keepdim=True)
+    return p * torch.tensor(aspect, dtype=torch.float64)
+
+
+def _chair_points(n: int, seed: int = 0) -> torch.Tensor:
+    """Surface samples of a chair-like union of boxes (seat, back, four legs)."""
+    trimesh = pytest.importorskip("trimesh")
+    parts = [((1.0, 0.1, 1.0), (0, 0, 0)), ((1.0, 1.0, 0.1), (0, 0.55, -0.45))]
+    parts += [((0.1, 0.8, 0.1), (sx * 0.45, -0.45, sz * 0.45)) for sx in (-1, 1) for sz in (-1, 1)]
+    meshes = []
+    for ext, ctr in parts:
+        m = trimesh.creation.box(extents=ext)
+        m.apply_translation(ctr)
+        meshes.append(m)
+    mesh = trimesh.util.concatenate(meshes)
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return torch.from_numpy(np.asarray(pts, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------------------------------
+# templates
+# --------------------------------------------------------------------------------------------------
+
+
+def test_icosphere_42_is_closed_outward_and_unit():
+    c = icosphere(42)
+    assert c.verts.shape == (42, 3) and c.faces.shape == (80, 3) and c.verts.dtype == torch.float64
+    torch.testing.assert_close(c.verts.norm(dim=1), torch.ones(42, dtype=torch.float64))
+    assert _edges_ok(c) and signed_volume(c) > 0 and is_convex(c)
+    assert [icosphere(n).num_verts for n in (12, 40, 162, 600)] == [12, 42, 162, 642]
+
+
+@pytest.mark.skipif(
+    not (SHARED / "cages" / "neuralcage_sphere_V42_F80.off").is_file(), reason="shared data not available"
+)
+def test_flat_icosphere_is_neuralcage_template():
+    trimesh = pytest.importorskip("trimesh")
+    ref = trimesh.load(SHARED / "cages" / "neuralcage_sphere_V42_F80.off", process=False)
+    rv = torch.tensor(np.asarray(ref.vertices), dtype=torch.float64)
+    ours = icosphere(42, project=False)
+    d = torch.cdist(ours.verts, rv)
+    assert float(d.min(1).values.max()) < 1e-6  # the file stores 7 decimals
+    match = d.argmin(1)
+    assert {tuple(sorted(t)) for t in match[ours.faces].tolist()} == {
+        tuple(sorted(t)) for t in ref.faces.tolist()
+    }
+    # The reference file is wound outward as well.
+    assert signed_volume(Cage(rv, torch.tensor(np.asarray(ref.faces)))) > 0
+
+
+def test_fibonacci_sphere_has_exact_count_and_is_outward():
+    for n in (20, 57, 100):
+        c = fibonacci_sphere(n)
+        assert c.num_verts == n and c.faces.shape[0] == 2 * n - 4
+        assert _edges_ok(c) and signed_volume(c) > 0 and is_convex(c)
+
+
+def test_fit_template_encloses_every_sample_with_the_margin():
+    pts = _chair_points(2000) * torch.tensor([3.0, 1.0, 2.0], dtype=torch.float64) + 7.0
+    for anisotropic in (False, True):
+        for margin in (0.0, 0.3):
+            cage = fit_template(icosphere(42), pts, margin, anisotropic=anisotropic)
+            _, wsum = mean_value_coordinates_chunked(pts, cage.verts, cage.faces)
+            assert bool((wsum > 0).all())
+            center = 0.5 * (pts.amin(0) + pts.amax(0))
+            gauge = radial_gauge(pts, cage, center)
+            assert float(gauge.max()) == pytest.approx(1.0 / (1.0 + margin), rel=1e-9)
+    iso = fit_template(icosphere(42), pts, 0.1)
+    aniso = fit_template(icosphere(42), pts, 0.1, anisotropic=True)
+    assert signed_volume(aniso) < signed_volume(iso)  # the stretched cage is tighter
+
+
+def test_fit_template_handles_a_non_convex_user_cage(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    # A star-shaped but non-convex cage: an octahedron with its equatorial vertices pulled in.
+    oct_ = trimesh.creation.icosphere(subdivisions=1)
+    v = oct_.vertices.copy()
+    v[np.abs(v[:, 1]) < 0.3] *= 0.6
+    mesh = trimesh.Trimesh(v, oct_.faces[:, ::-1], process=False)  # inward winding on disk
+    path = tmp_path / "cage.obj"
+    mesh.export(path)
+    cage = load_template(path)
+    assert signed_volume(cage) > 0 and not is_convex(cage)
+    pts = _blob(3000)
+    fitted = fit_template(cage, pts, 0.05)
+    _, wsum = mean_value_coordinates_chunked(pts, fitted.verts, fitted.faces)
+    assert bool((wsum > 0).all())
+
+
+def test_template_specs_and_bad_templates(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    assert resolve_template("icosphere42").num_verts == 42
+    assert resolve_template("icosphere162").num_verts == 162
+    assert resolve_template("sphere30").num_verts == 30
+    box = trimesh.creation.box()
+    box.export(tmp_path / "box.obj")
+    assert resolve_template(str(tmp_path / "box.obj")).num_verts == 8
+    with pytest.raises(ValueError, match="unknown cage template 'cube'"):
+        resolve_template("cube")
+    with pytest.raises(ValueError, match="cage template file not found"):
+        resolve_template(str(tmp_path / "missing.obj"))
+    open_mesh = trimesh.Trimesh(box.vertices, box.faces[:-2], process=False)
+    open_mesh.export(tmp_path / "open.obj")
+    with pytest.raises(ValueError, match="not a closed 2-manifold"):
+        load_template(tmp_path / "open.obj")
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        fit_template(icosphere(42), _blob(10), -0.1)
+    with pytest.raises(ValueError, match="single point"):
+        fit_template(icosphere(42), torch.ones(5, 3), 0.1)
+
+
+# --------------------------------------------------------------------------------------------------
+# network
+# --------------------------------------------------------------------------------------------------
+
+
+def test_zero_initialised_decoders_give_the_identity(device):
+    c0 = fit_template(icosphere(42), _blob(2000), 0.1).verts.to(device)
+    torch.manual_seed(0)
+    net = CageNetwork(c0, bottleneck=64).to(device)
+    src, tgt = _blob(500, 1).to(device), (_blob(700, 2) * 1.7).to(device)
+    cage_src, cage_dst = net(src, tgt)
+    assert cage_src.dtype == torch.float64
+    assert torch.equal(cage_src, c0) and torch.equal(cage_dst, cage_src)
+    # Hence the deformation is exactly the identity.
+    phi, _ = mean_value_coordinates(src, cage_src, icosphere(42).faces.to(device))
+    torch.testing.assert_close(phi @ cage_dst, src, rtol=0, atol=1e-12)
+
+
+def test_gradients_flow_to_both_decoders(device):
+    faces = icosphere(42).faces.to(device)
+    c0 = fit_template(icosphere(42), _blob(2000), 0.1).verts.to(device)
+    torch.manual_seed(0)
+    net = CageNetwork(c0, bottleneck=64).to(device)
+    src, tgt = (
+        _blob(400, 1).to(device),
+        (_blob(400, 2) * torch.tensor([1.3, 0.7, 1.0], device=device, dtype=torch.float64)),
+    )
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+
+    def loss_step():
+        cage_src, cage_dst = net(src, tgt)
+        phi, _ = mean_value_coordinates(src, cage_src, faces)
+        opt.zero_grad()
+        (L.alignment_loss(phi @ cage_dst, tgt) + L.mvc_positivity_loss(phi)).backward()
+
+    loss_step()
+    for dec in (net.source_decoder, net.deform_decoder):
+        last = dec.mlp[-1]
+        assert last.weight.grad is not None and float(last.weight.grad.abs().sum()) > 0
+        assert float(last.bias.grad.abs().sum()) > 0
+    opt.step()
+    loss_step()
+    for module in (net.encoder, net.source_decoder, net.merger, net.deform_decoder):
+        for name, p in module.named_parameters():
+            assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+
+
+# --------------------------------------------------------------------------------------------------
+# losses
+# --------------------------------------------------------------------------------------------------
+
+
+def _random_rotation(seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))
+    return q if torch.det(q) > 0 else -q
+
+
+def test_shape_losses_vanish_under_similarity_and_see_bending():
+    pts = _chair_points(3000)
+    patches = L.source_patches(pts, 16)
+    assert patches.idx.shape == (3000, 16) and bool((patches.idx[:, 0] == torch.arange(3000)).all())
+    shift = torch.tensor([0.3, -1.0, 2.0], dtype=torch.float64)
+    assert float(L.normal_loss(patches, 1.7 * pts + shift)) < 1e-10
+    # p2f compares distances to the local planes: blind to rotations too (not to scaling).
+    moved = pts @ _random_rotation(3).T + shift
+    assert float(L.point_to_surface_loss(patches, moved)) < 1e-20
+    # The normal term compares normal directions in world space (as NeuralCage's NormalLoss), so
+    # a rotation is penalised; a sign flip of PCA normals is not.
+    assert float(L.normal_loss(patches, moved)) > 1e-2
+    # A bend rotates normals and curves flat patches.
+    x, y, z = pts.unbind(1)
+    bent = torch.stack([x, y + 0.8 * torch.sin(3.0 * x), z], 1)
+    assert float(L.normal_loss(patches, bent)) > 1e-2
+    assert (
+        float(L.point_to_surface_loss(patches, bent))
+        > 10 * float(L.point_to_surface_loss(patches, moved)) + 1e-9
+    )
+
+
+def test_normal_loss_is_differentiable_on_disc_patches():
+    """Flat, isotropic patches (equal largest eigenvalues) must not give NaN gradients."""
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(2000, 2, generator=g, dtype=torch.float64)
+    pts = torch.cat([xy, torch.zeros(2000, 1, dtype=torch.float64)], 1)
+    patches = L.source_patches(pts, 16)
+    deformed = pts.clone().requires_grad_(True)
+    loss = L.normal_loss(patches, deformed * torch.tensor([1.0, 1.0, 1.0], dtype=torch.float64))
+    loss.backward()
+    assert torch.isfinite(deformed.grad).all()
+
+
+def test_mvc_positivity_symmetry_and_ramp():
+    cage = fit_template(icosphere(42), _blob(2000), 0.1)
+    phi, _ = mean_value_coordinates(_blob(500, 3) * 0.5, cage.verts, cage.faces)
+    assert float(L.mvc_positivity_loss(phi)) == 0.0  # convex cage, interior points
+    neg = phi.clone()
+    neg[0, 0] = -0.5
+    assert float(L.mvc_positivity_loss(neg)) == pytest.approx(0.25 / neg.numel())
+    sym = _blob(1000, 4)
+    sym = torch.cat([sym, sym * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)])
+    assert float(L.symmetry_loss(sym, "x")) == 0.0
+    assert float(L.symmetry_loss(sym + torch.tensor([0.2, 0, 0], dtype=torch.float64), "x")) > 0.01
+    with pytest.raises(ValueError, match="symmetry axis must be one of"):
+        L.symmetry_loss(sym, "w")
+    assert L.ramp_weight(0.1, 0.0) == pytest.approx(0.01) and L.ramp_weight(0.1, 1.0) == pytest.approx(0.1)
+
+
+def test_enclosure_loss_pushes_the_cage_out_of_the_samples():
+    pts = _blob(2000, 5)
+    center = torch.zeros(3, dtype=torch.float64)
+    loose = fit_template(icosphere(42), pts, 0.2)
+    assert float(L.enclosure_loss(pts, loose.verts, loose.faces, center, 0.05)) == 0.0
+    tight = (loose.verts * 0.7).requires_grad_(True)  # samples now poke out
+    loss = L.enclosure_loss(pts, tight, loose.faces, center, 0.05)
+    assert float(loss) > 0
+    loss.backward()
+    # Descending the gradient grows the cage (outward radial component of -grad).
+    outward = -(tight.grad * tight.detach()).sum(-1)
+    assert float(outward.sum()) > 0 and bool((outward >= -1e-15).all())
+
+
+# --------------------------------------------------------------------------------------------------
+# learning
+# --------------------------------------------------------------------------------------------------
+
+_FAST = dict(num_steps=12, batch_size=256, encoder_points=256, eval_samples=500, bottleneck=64)
+
+
+def test_learning_is_deterministic_with_the_seed():
+    src, tgt = _blob(1000, 0), _blob(1000, 1, aspect=(1.2, 0.5, 0.5))
+    cfg = CageLearnConfig(**_FAST)
+    a = learn_cages(src, tgt, cfg, progress=False)
+    b = learn_cages(src, tgt, cfg, progress=False)
+    assert torch.equal(a.cage_src.verts, b.cage_src.verts) and torch.equal(a.cage_dst.verts, b.cage_dst.verts)
+    assert a.losses == b.losses
+    c = learn_cages(src, tgt, CageLearnConfig(**{**_FAST, "seed": 1}), progress=False)
+    assert not torch.equal(a.cage_dst.verts, c.cage_dst.verts)
+    # The global RNG is left alone.
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    learn_cages(src, tgt, cfg, progress=False)
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_learning_result_fields_and_progress_bar(capsys):
+    src = _blob(1000, 0) * 4.0 + 10.0
+    tgt = _blob(1000, 1, aspect=(1.3, 0.5, 0.4))
+    r = learn_cages(src, tgt, CageLearnConfig(**_FAST), progress=True)
+    assert len(r.losses) == _FAST["num_steps"] and {"chamfer", "total"} <= set(r.losses[-1])
+    assert r.cage_src.verts.shape == (42, 3) and torch.equal(r.cage_src.faces, r.cage_dst.faces)
+    # The source cage sits in the source's world frame around the source samples.
+    _, wsum = mean_value_coordinates_chunked(src, r.cage_src.verts, r.cage_src.faces)
+    assert float((wsum > 0).double().mean()) > 0.99
+    assert r.chamfer_after < r.chamfer_before
+    assert set(r.timings) >= {"setup", "learn", "eval", "total"}
+    assert r.config["num_steps"] == _FAST["num_steps"]
+    assert "cage" in capsys.readouterr().out
+
+
+def test_source_normals_feed_the_normal_term():
+    src, tgt = _blob(1000, 0), _blob(1000, 1, aspect=(1.2, 0.5, 0.5))
+    radial = src / src.norm(dim=1, keepdim=True)  # normals of the ellipsoid-ish blob (not exact)
+    cfg = CageLearnConfig(**_FAST)
+    with_n = learn_cages(src, tgt, cfg, source_normals=radial, progress=False)
+    without = learn_cages(src, tgt, cfg, progress=False)
+    assert with_n.losses[0]["normal"] != without.losses[0]["normal"]
+    with pytest.raises(ValueError, match="source normals must have the shape of the source points"):
+        learn_cages(src, tgt, cfg, source_normals=radial[:10], progress=False)
+
+
+def test_keep_target_scale():
+    src = _blob(1000, 0)
+    tgt = 3.0 * _blob(1000, 1) + 5.0
+    cfg = CageLearnConfig(**_FAST)
+    own = learn_cages(src, tgt, cfg, progress=False)
+    big = learn_cages(src, tgt, CageLearnConfig(**{**_FAST, "keep_target_scale": True}), progress=False)
+    size = lambda c: float((c.verts.amax(0) - c.verts.amin(0)).norm())  # noqa: E731
+    assert size(own.cage_dst) == pytest.approx(size(own.cage_src), rel=0.2)
+    ratio = float(own.target_scale / own.source_scale)
+    assert ratio == pytest.approx(3.0, rel=0.1)
+    assert size(big.cage_dst) == pytest.approx(ratio * size(own.cage_dst), rel=1e-9)
+    torch.testing.assert_close(big.cage_src.verts, own.cage_src.verts)
+    # Both stay centred where the source was.
+    centre = lambda c: 0.5 * (c.verts.amax(0) + c.verts.amin(0))  # noqa: E731
+    assert float(centre(big.cage_dst).norm()) < 0.3
+
+
+def test_learning_rejects_bad_inputs():
+    good = _blob(100)
+    with pytest.raises(ValueError, match=r"source points must have shape \[P, 3\]"):
+        learn_cages(good[:, :2], good)
+    with pytest.raises(ValueError, match="target points contain non-finite"):
+        learn_cages(good, torch.full((100, 3), float("nan")))
+    with pytest.raises(ValueError, match="source points needs at least 4 points"):
+        learn_cages(good[:2], good)
+    with pytest.raises(ValueError, match="degenerate point set"):
+        learn_cages(torch.ones(100, 3), good)
+
+
+def _smooth_cage_map(v: torch.Tensor) -> torch.Tensor:
+    """A smooth non-affine map of cage vertices: taper, bend and a bulge."""
+    x, y, z = v.unbind(1)
+    return torch.stack(
+        [
+            x * (1.0 + 0.25 * y) + 0.1 * torch.sin(1.5 * z),
+            y + 0.15 * x * x - 0.1 * z,
+            z * (1.0 - 0.2 * y) + 0.05 * x * y,
+        ],
+        1,
+    )
+
+
+def test_self_consistency_recovers_a_known_cage_deformation():
+    """Target = source moved by a known cage pair: the learned deformation must reproduce it.
+
+    Checks Chamfer and, stronger, the point-to-point error against the true correspondences
+    (the Chamfer loss never sees them).
+    """
+    src = _chair_points(6000, seed=0)
+    src_n, c_s, s_s = normalise_points(src, "maxabs")
+    c0 = fit_template(icosphere(42), src_n, CageLearnConfig().margin)
+    phi, _ = mean_value_coordinates_chunked(src_n, c0.verts, c0.faces)
+    tgt_n = phi @ _smooth_cage_map(c0.verts)  # true correspondences, normalised source frame
+    tgt = tgt_n * s_s + c_s
+    truth_disp = float((tgt_n - src_n).norm(dim=1).mean())
+
+    cfg = CageLearnConfig(num_steps=300, batch_size=512, encoder_points=1024, eval_samples=3000, seed=0)
+    r = learn_cages(src, tgt, cfg, progress=False)
+    # Where the learned deformation sends the source, in the target's normalised frame.
+    phi_l, _ = mean_value_coordinates_chunked(src, r.cage_src.verts, r.cage_src.faces)
+    moved_n = (phi_l @ r.cage_dst.verts - r.source_center) / r.source_scale
+    truth_in_t = normalise_points(tgt_n, "maxabs")[0]
+    corr_err = float((moved_n - truth_in_t).norm(dim=1).mean())
+    cd_after = float(chamfer_distance(moved_n, truth_in_t))
+    cd_before = float(chamfer_distance(src_n, truth_in_t))
+    print(
+        f"self-consistency: mean displacement {truth_disp:.4f}, correspondence error {corr_err:.4f}, "
+        f"CD {cd_before:.2e} -> {cd_after:.2e}"
+    )
+    assert cd_after < 0.1 * cd_before
+    assert corr_err < 0.25 * truth_disp
+
+
+# --------------------------------------------------------------------------------------------------
+# dev pairs (pairs.json protocol)
+# --------------------------------------------------------------------------------------------------
+
+DEV_SUBSET = (0, 6, 9)
+"""Representative pairs in the tests: a chair (small baseline), the airplane (z-up target, yaw 90)
+and the real 3DGS donut (z-up source). All ten run in benchmarks/bench_pairs.py."""
+
+
+def _pairs() -> list[dict]:
+    path = SHARED / "pairs.json"
+    return json.loads(path.read_text())["pairs"] if path.is_file() else []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", DEV_SUBSET)
+def test_dev_pair_beats_the_identity_baseline(index):
+    if not (SHARED / "pairs.json").is_file():
+        pytest.skip("shared data not available")
+    from helpers_mesh import load_mesh, mesh_to_splats
+
+    from cagegs_ns.targets import apply_frame, load_target, sample_source_points
+
+    pair = _pairs()[index]
+    if pair["source"].endswith(".ply"):
+        from cagegs_ns.io.ply import read_gaussian_ply
+
+        splats = read_gaussian_ply(SHARED / pair["source"])
+    else:
+        splats = mesh_to_splats(*load_mesh(SHARED / pair["source"]), num=60000, seed=123)
+    learn_src = sample_source_points(splats, 30000, seed=0).numpy()
+    learn_src = torch.from_numpy(apply_frame(learn_src, None, up=pair["source_up"])[0])
+    frame = dict(up=pair["target_up"], yaw_deg=pair["target_yaw_deg"])
+    learn_tgt = load_target(SHARED / pair["target"], num_samples=30000, seed=7, **frame).points
+
+    r = learn_cages(learn_src, learn_tgt, CageLearnConfig(), progress=False)
+
+    # pairs.json protocol: its own samples (seed 0 / 1), frames, diagonal normalisation.
+    eval_src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"]).points
+    eval_tgt = load_target(SHARED / pair["target"], num_samples=20000, seed=1, **frame).points
+    phi, _ = mean_value_coordinates_chunked(eval_src, r.cage_src.verts, r.cage_src.faces)
+    diag = lambda p: normalise_points(p, "diagonal")[0]  # noqa: E731
+    before = float(chamfer_distance(diag(eval_src), diag(eval_tgt)))
+    after = float(chamfer_distance(diag(phi @ r.cage_dst.verts), diag(eval_tgt)))
+    print(
+        f"pair {index} ({pair['category']}): baseline {pair['cd_identity_baseline']:.5f} ours before {before:.5f} "
+        f"after {after:.5f} ({after / pair['cd_identity_baseline']:.2f}x) in {r.timings['total']:.1f}s"
+    )
+    assert round(before, 5) == pair["cd_identity_baseline"]
+    assert after <= 0.6 * pair["cd_identity_baseline"]
+    assert math.isfinite(r.chamfer_after) and r.chamfer_after < r.chamfer_before
