@@ -184,9 +184,9 @@ def detect_target(path: str | os.PathLike) -> tuple[TargetKind, str]:
     if _OFF_MAGIC.match(head):
         return "mesh", "off"
     size = path.stat().st_size
-    if len(head) >= 84 and not head.lstrip().startswith(b"solid"):
+    if len(head) >= 84:  # binary STL: 80-byte header (may itself start with "solid"), count, 50 B/face
         n_tri = int(np.frombuffer(head[80:84], dtype="<u4")[0])
-        if size == 84 + 50 * n_tri:
+        if n_tri > 0 and size == 84 + 50 * n_tri:
             return "mesh", "stl"
 
     if b"\x00" in head:

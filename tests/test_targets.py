@@ -393,3 +393,22 @@ def test_target_shape_is_a_dataclass_of_tensors(tmp_path):
     np.save(tmp_path / "p.npy", np.random.default_rng(0).normal(size=(10, 3)))
     t = load_target(tmp_path / "p.npy")
     assert isinstance(t, TargetShape) and t.path == tmp_path / "p.npy" and t.kind == "points"
+
+
+def test_mesh_to_splats_helper_lays_flat_gaussians_in_the_faces():
+    mesh = _box_mesh(extents=(2.0, 1.0, 0.5))
+    splats = mesh_to_splats(mesh.vertices, mesh.faces, num=500, seed=0, sh_degree=2)
+    assert splats.num == 500 and splats.sh_degree == 2
+    q = splats.normalized_quats().double()
+    w, x, y, z = q.unbind(1)
+    # Third column of the rotation matrix (wxyz convention): the Gaussian's thinnest axis.
+    axis = torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
+    _, face_idx = trimesh.sample.sample_surface(mesh, 500, seed=0)
+    normals = torch.from_numpy(np.asarray(mesh.face_normals[face_idx]))
+    torch.testing.assert_close(
+        (axis * normals).sum(1).abs(), torch.ones(500, dtype=torch.float64), atol=1e-5, rtol=0
+    )
+    s = splats.scales.exp()
+    assert bool((s[:, 2] < 0.1 * s[:, 0]).all())
+    pts, _ = trimesh.sample.sample_surface(mesh, 500, seed=0)
+    np.testing.assert_allclose(splats.means.numpy(), pts, atol=1e-6)

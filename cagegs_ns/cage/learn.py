@@ -63,7 +63,9 @@ class CageLearnConfig:
     """Relative clearance of the fitted template around the source samples (ours; NeuralCage
     scales its unit template by 2 around shapes in [-1, 1]^3, which encloses a cube with ~3 %)."""
     anisotropic_template: bool = False
-    """Stretch the template to the source's bounding-box aspect before fitting (ours)."""
+    """Stretch the template to the source's bounding-box aspect before fitting (ours). Tighter for
+    elongated shapes whose extremes are not at the bbox corners (a car: 0.77 → 0.74 of the identity
+    Chamfer), looser for box-like ones (a table top fills its corners), so off by default."""
     chamfer_weight: float = L.NEURALCAGE_WEIGHTS["chamfer"]
     """Weight of the Chamfer alignment loss (NeuralCage ``--loss CD``, ``--loss_weight`` 1)."""
     mvc_weight: float = L.NEURALCAGE_WEIGHTS["mvc"]

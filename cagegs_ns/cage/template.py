@@ -295,9 +295,11 @@ def fit_template(
     base = Cage(verts, template.faces)
     origin = torch.zeros(3, dtype=torch.float64)
     with torch.no_grad():
-        gauge = radial_gauge(pts - center, base, origin)
-    if not torch.isfinite(gauge).all():
-        raise ValueError("cage template is not star-shaped around its centre; cannot fit it")
+        rays = pts - center
+        missed = (hit_faces(rays, base) < 0) & (rays.norm(dim=1) > 0)
+        if bool(missed.any()):
+            raise ValueError("cage template does not surround its bounding-box centre; cannot fit it")
+        gauge = radial_gauge(rays, base, origin)
     scale = float(gauge.amax()) * (1.0 + margin)
     scale = max(scale, 1e-12 * float(half.amax()))
     cage = Cage(verts * scale + center, template.faces)

@@ -61,15 +61,26 @@ if [ ! -f /tmp/stage_deform.done ]; then
   MAN="--source-cage $K/known_source_cage.obj --deformed-cage $K/known_deformed_cage.obj"
   $D $MAN --timestamp gt_ours 2>&1 | tail -4 | tee -a $LOG
   $D $MAN --covariance keep --timestamp gt_pos 2>&1 | tail -2 | tee -a $LOG
+  if [ -z "$QUICK" ]; then
   $D $MAN --jacobian sampled --timestamp gt_sampled 2>&1 | tail -2 | tee -a $LOG
   $D $MAN --mode bbox --timestamp gt_bbox 2>&1 | tail -2 | tee -a $LOG
   $D --target $K/known_target.npy --timestamp learned 2>&1 | tail -4 | tee -a $LOG
   $D --target .gpudata/meshes/libigl_truck_shrec09.obj --target-up y --source-up z --timestamp truck 2>&1 | tail -4 | tee -a $LOG
+  fi
   touch /tmp/stage_deform.done
   say "deformed"
 fi
 
 C=$RUNS/lego/cagegs
+if [ ! -f /tmp/stage_render.done ] && [ -n "$QUICK" ]; then
+  python3 scripts/gpu/render_grid.py $OUT/grid_known_cage.png --cams 2 17 42 \
+    --run "source=$SRC" --run "position-only=$C/gt_pos/config.yml" --run "ours (exact J + SH)=$C/gt_ours/config.yml" \
+    --title "lego, known cage deformation (stretch 1.4 + bend + taper)" 2>&1 | tail -3 | tee -a $LOG
+  python3 scripts/gpu/render_grid.py $OUT/lambda_strip.png --cams 17 \
+    --run "ours=$C/gt_ours/config.yml" --lambdas 0 0.5 1 1.25 2>&1 | tail -6 | tee -a $LOG
+  touch /tmp/stage_render.done /tmp/stage_bench.done
+  say "rendered (quick)"
+fi
 if [ ! -f /tmp/stage_render.done ]; then
   python3 scripts/gpu/render_grid.py $OUT/grid_known_cage.png --cams 2 17 42 \
     --run "source=$SRC" --run "position-only=$C/gt_pos/config.yml" --run "bbox scaling=$C/gt_bbox/config.yml" \
