@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 ALEXNET = Path("hub") / "checkpoints" / "alexnet-owt-7be5be79.pth"
@@ -62,3 +63,11 @@ def example_run(tmp_path_factory, alexnet_stub) -> Path:
     from cagegs_ns.example import make_example_run
 
     return make_example_run(tmp_path_factory.mktemp("example"), n=2000, seed=0, sh_degree=3)
+
+
+@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def device(request) -> torch.device:
+    """Runs a test body on the CPU and, when one is present, on CUDA (skipped otherwise)."""
+    if request.param == "cuda" and not torch.cuda.is_available():
+        pytest.skip("CUDA not available")
+    return torch.device(request.param)

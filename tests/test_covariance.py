@@ -21,13 +21,6 @@ from cagegs_ns.ops.covariance import (
 F64 = torch.float64
 
 
-@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
-def device(request) -> torch.device:
-    if request.param == "cuda" and not torch.cuda.is_available():
-        pytest.skip("CUDA not available")
-    return torch.device(request.param)
-
-
 def _naive_rotmat(q: torch.Tensor) -> torch.Tensor:
     """Reference: R v = q v q* with Hamilton products, one quaternion at a time."""
 

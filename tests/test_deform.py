@@ -24,13 +24,6 @@ from cagegs_ns.types import Cage, Splats
 F64 = torch.float64
 
 
-@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
-def device(request) -> torch.device:
-    if request.param == "cuda" and not torch.cuda.is_available():
-        pytest.skip("CUDA not available")
-    return torch.device(request.param)
-
-
 def _ico_cage() -> Cage:
     mesh = trimesh.creation.icosphere(subdivisions=1)
     return Cage(torch.tensor(mesh.vertices, dtype=F64), torch.tensor(mesh.faces, dtype=torch.int64))

@@ -12,13 +12,6 @@ from cagegs_ns.ops.mvc import mean_value_coordinates
 F64 = torch.float64
 
 
-@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
-def device(request) -> torch.device:
-    if request.param == "cuda" and not torch.cuda.is_available():
-        pytest.skip("CUDA not available")
-    return torch.device(request.param)
-
-
 def _icosphere() -> tuple[torch.Tensor, torch.Tensor]:
     mesh = trimesh.creation.icosphere(subdivisions=1)
     return torch.tensor(mesh.vertices, dtype=F64), torch.tensor(mesh.faces, dtype=torch.int64)

@@ -19,13 +19,6 @@ from cagegs_ns.ops.mvc import (
 F64 = torch.float64
 
 
-@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
-def device(request) -> torch.device:
-    if request.param == "cuda" and not torch.cuda.is_available():
-        pytest.skip("CUDA not available")
-    return torch.device(request.param)
-
-
 # ----------------------------------------------------------------------------- cages
 
 

@@ -39,7 +39,9 @@ def _random_case(seed: int, n: int, wildness: float, outside_frac: float, scale_
     radial = 1.0 + 0.3 * torch.rand(base.verts.shape[0], 1, generator=g, dtype=torch.float64)
     src = Cage(base.verts * radial, base.faces)
     # Deformed cage: smooth part + per-vertex noise of size `wildness` (large values fold the cage).
-    smooth = src.verts @ (torch.eye(3, dtype=torch.float64) + 0.5 * torch.randn(3, 3, generator=g, dtype=torch.float64))
+    smooth = src.verts @ (
+        torch.eye(3, dtype=torch.float64) + 0.5 * torch.randn(3, 3, generator=g, dtype=torch.float64)
+    )
     noise = wildness * torch.randn(src.verts.shape, generator=g, dtype=torch.float64)
     dst = Cage(smooth + noise, src.faces)
     n_out = int(n * outside_frac)

@@ -19,13 +19,6 @@ gsplat_impl = pytest.importorskip("gsplat.cuda._torch_impl")
 F64 = torch.float64
 
 
-@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
-def device(request) -> torch.device:
-    if request.param == "cuda" and not torch.cuda.is_available():
-        pytest.skip("CUDA not available")
-    return torch.device(request.param)
-
-
 def _colour(degree: int, dirs: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
     """gsplat's reference SH colour: dirs [N, D, 3], coeffs [N, K, 3] -> [N, D, 3]."""
     n, d = dirs.shape[:2]
