@@ -32,24 +32,15 @@ import time
 from pathlib import Path
 
 import torch
+from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _machine(device: str) -> dict:
     info = {
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cpu_cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
@@ -64,7 +55,7 @@ def _machine(device: str) -> dict:
 
 
 def _device_name(device: str) -> str:
-    name = torch.cuda.get_device_name(0) if device == "cuda" else f"cpu-{_cpu_model()}"
+    name = torch.cuda.get_device_name(0) if device == "cuda" else f"cpu-{cpu_model()}"
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 

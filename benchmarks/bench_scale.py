@@ -15,12 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import time
 from pathlib import Path
 
 import torch
+from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def rss_gib() -> float:
@@ -58,7 +58,10 @@ def main() -> None:
     t_gen = time.perf_counter() - t0
     cage = icosphere(42)
     v = cage.verts
-    dst = Cage(v + 0.15 * torch.sin(2.5 * v[:, [1, 2, 0]]) + torch.tensor([0.0, 0.2, 0.0]) * v[:, :1] ** 2, cage.faces)
+    dst = Cage(
+        v + 0.15 * torch.sin(2.5 * v[:, [1, 2, 0]]) + torch.tensor([0.0, 0.2, 0.0]) * v[:, :1] ** 2,
+        cage.faces,
+    )
     cfg = DeformSettings()
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -88,10 +91,7 @@ def main() -> None:
         "num_outside": int(field.num_outside),
         "det_nonpositive": stats.get("det_nonpositive"),
         "machine": {
-            "cpu": next(
-                (ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")),
-                platform.processor(),
-            ),
+            "cpu": cpu_model(),
             "cores": os.cpu_count(),
             "torch_threads": torch.get_num_threads(),
             "torch": torch.__version__,

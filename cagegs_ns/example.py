@@ -14,7 +14,6 @@ import nerfstudio (only `make_example_run` does).
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import math
@@ -400,16 +399,9 @@ def splatfacto_example_config(
     data_dir: Path, output_dir: Path, experiment_name: str, timestamp: str, sh_degree: int
 ):
     """nerfstudio's stock splatfacto `TrainerConfig` (a deep copy) set up for the example on the CPU."""
-    from nerfstudio.configs.method_configs import method_configs
+    from cagegs_ns.ns.config_io import stock_splatfacto_config
 
-    config = copy.deepcopy(method_configs["splatfacto"])
-    config.data = data_dir
-    config.pipeline.datamanager.data = data_dir
-    dp = config.pipeline.datamanager.dataparser
-    dp.orientation_method = "none"
-    dp.center_method = "none"
-    dp.auto_scale_poses = False
-    config.pipeline.model.sh_degree = sh_degree
+    config = stock_splatfacto_config(data_dir, sh_degree)
     config.machine.device_type = "cpu"
     config.output_dir = output_dir
     config.experiment_name = experiment_name

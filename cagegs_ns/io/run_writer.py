@@ -15,7 +15,6 @@ no run directory behind; the source run is only read. nerfstudio is imported ins
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import datetime
 import json
@@ -124,21 +123,6 @@ def _model_config_cls(method_name: str) -> type:
     return SplatfactoModelConfig
 
 
-def _ply_only_source_config(data_dir: Path, sh_degree: int) -> Any:
-    """Stock splatfacto config for a run without a source run: data = the proxy dataset, identity frame."""
-    from nerfstudio.configs.method_configs import method_configs
-
-    cfg = copy.deepcopy(method_configs["splatfacto"])
-    cfg.data = data_dir
-    cfg.pipeline.datamanager.data = data_dir
-    dp = cfg.pipeline.datamanager.dataparser
-    dp.orientation_method = "none"
-    dp.center_method = "none"
-    dp.auto_scale_poses = False
-    cfg.pipeline.model.sh_degree = sh_degree
-    return cfg
-
-
 def write_run(
     source_config: str | os.PathLike | None,
     output_dir: str | os.PathLike,
@@ -218,7 +202,9 @@ def write_run(
             ckpt_path = find_latest_checkpoint(source_config)
             source_ckpt, _, _ = load_splatfacto_checkpoint(ckpt_path)
     else:
-        src_cfg = _ply_only_source_config(run_dir / "data", splats.sh_degree)
+        from cagegs_ns.ns.config_io import stock_splatfacto_config
+
+        src_cfg = stock_splatfacto_config(run_dir / "data", splats.sh_degree)
         if source_ckpt is None:
             source_ckpt = fresh_checkpoint(splats, step=0)
     cfg = make_output_config(

@@ -146,3 +146,19 @@ def dump_config(cfg: Any) -> str:
     import yaml
 
     return yaml.dump(cfg)
+
+
+def stock_splatfacto_config(data_dir: Path, sh_degree: int) -> Any:
+    """nerfstudio's stock splatfacto ``TrainerConfig`` (a deep copy) reading ``data_dir`` in the identity
+    frame (no re-orientation, centring or auto scale), with the given SH degree."""
+    from nerfstudio.configs.method_configs import method_configs
+
+    cfg = copy.deepcopy(method_configs["splatfacto"])
+    cfg.data = data_dir
+    cfg.pipeline.datamanager.data = data_dir
+    dp = cfg.pipeline.datamanager.dataparser
+    dp.orientation_method = "none"
+    dp.center_method = "none"
+    dp.auto_scale_poses = False
+    cfg.pipeline.model.sh_degree = sh_degree
+    return cfg
