@@ -33,7 +33,7 @@ sys.path.insert(0, str(REPO / "tests"))
 from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
 
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
-from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points  # noqa: E402
+from cagegs_ns.eval.metrics import protocol_chamfer  # noqa: E402
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked  # noqa: E402
 from cagegs_ns.targets import apply_frame, load_target, sample_source_points  # noqa: E402
 
@@ -58,10 +58,6 @@ def machine_info(device: torch.device) -> dict:
 def machine_slug(device: torch.device) -> str:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu-{cpu_model()}"
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
-
-
-def _diag_cd(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(chamfer_distance(normalise_points(a, "diagonal")[0], normalise_points(b, "diagonal")[0]))
 
 
 def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
@@ -89,8 +85,8 @@ def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
     return {
         "pair": f"{pair['category']}: {Path(pair['source']).stem} -> {Path(pair['target']).stem}",
         "cd_identity_baseline": pair["cd_identity_baseline"],
-        "cd_before": _diag_cd(eval_src, eval_tgt),
-        "cd_after": _diag_cd(deformed, eval_tgt),
+        "cd_before": protocol_chamfer(eval_src, eval_tgt),
+        "cd_after": protocol_chamfer(deformed, eval_tgt),
         "seconds_learn": result.timings["total"],
         "seconds_load": t_load,
         "ms_per_step": 1000 * result.timings["per_step"],

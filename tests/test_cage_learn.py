@@ -434,6 +434,7 @@ def test_dev_pair_beats_the_identity_baseline(index):
         pytest.skip("shared data not available")
     from helpers_mesh import load_mesh, mesh_to_splats
 
+    from cagegs_ns.eval.metrics import protocol_chamfer
     from cagegs_ns.targets import apply_frame, load_target, sample_source_points
 
     pair = _pairs()[index]
@@ -454,9 +455,8 @@ def test_dev_pair_beats_the_identity_baseline(index):
     eval_src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"]).points
     eval_tgt = load_target(SHARED / pair["target"], num_samples=20000, seed=1, **frame).points
     phi, _ = mean_value_coordinates_chunked(eval_src, r.cage_src.verts, r.cage_src.faces)
-    diag = lambda p: normalise_points(p, "diagonal")[0]  # noqa: E731
-    before = float(chamfer_distance(diag(eval_src), diag(eval_tgt)))
-    after = float(chamfer_distance(diag(phi @ r.cage_dst.verts), diag(eval_tgt)))
+    before = protocol_chamfer(eval_src, eval_tgt)
+    after = protocol_chamfer(phi @ r.cage_dst.verts, eval_tgt)
     print(
         f"pair {index} ({pair['category']}): baseline {pair['cd_identity_baseline']:.5f} ours before {before:.5f} "
         f"after {after:.5f} ({after / pair['cd_identity_baseline']:.2f}x) in {r.timings['total']:.1f}s"

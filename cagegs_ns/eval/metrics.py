@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cagegs_ns import targets
 from cagegs_ns.errors import CageGSError
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 
@@ -39,14 +40,6 @@ SOURCE_SEED, TARGET_SEED = 0, 1
 """Sampling seeds of the protocol's source and target sets."""
 
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
-_UP_TO_Y = {
-    "y": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
-    "z": ((1, 0, 0), (0, 0, 1), (0, -1, 0)),  # (x, y, z) -> (x, z, -y), the protocol's map
-    "-z": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),  # (x, y, z) -> (x, -z, y)
-    "x": ((0, -1, 0), (1, 0, 0), (0, 0, 1)),  # (x, y, z) -> (-y, x, z)
-    "-x": ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),  # (x, y, z) -> (y, -x, z)
-    "-y": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),  # half turn about x
-}
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"
@@ -64,17 +57,16 @@ def up_rotation(up: str) -> Tensor:
     Args:
         up: one of ``x y z -x -y -z``.
     """
-    if up not in _UP_TO_Y:
+    if up not in UP_AXES:
         raise ValueError(f"up axis must be one of {UP_AXES}, got {up!r}")
-    return torch.tensor(_UP_TO_Y[up], dtype=torch.float64)
+    return torch.from_numpy(targets.up_rotation(up).copy())
 
 
 def yaw_rotation(yaw_deg: float) -> Tensor:
     """Rotation [3, 3] (float64) about +y: (x, z) -> (x cos + z sin, -x sin + z cos)."""
     if not math.isfinite(yaw_deg):
         raise ValueError(f"yaw must be a finite angle in degrees, got {yaw_deg}")
-    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+    return torch.from_numpy(targets.yaw_rotation(yaw_deg))
 
 
 def to_protocol_frame(
