@@ -90,6 +90,8 @@ def plan_job(cmd: DeformCommand) -> Plan:
         raise CageGSError("give exactly one source: --load-config CONFIG.yml or --load-ply FILE.ply")
     if not math.isfinite(cmd.interpolation):
         raise CageGSError(f"--interpolation must be a finite number, got {cmd.interpolation}")
+    if cmd.target_yaw != "auto" and not math.isfinite(cmd.target_yaw):
+        raise CageGSError(f"--target-yaw must be a finite number of degrees or auto, got {cmd.target_yaw}")
     from cagegs_ns.image.target import classify_target
 
     manual = cmd.source_cage is not None or cmd.deformed_cage is not None
@@ -332,7 +334,7 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
                 target_type=cmd.target_type if plan.target_kind == "shape" else "auto",
                 num_samples=cmd.num_samples,
                 up=cmd.target_up,
-                yaw_deg=cmd.target_yaw,
+                yaw_deg=0.0 if cmd.target_yaw == "auto" else cmd.target_yaw,
                 transform=cmd.target_transform,
                 seed=cmd.seed + 1,
             )
@@ -401,6 +403,15 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
 
         with timer.stage("sample_source"):
             src_pts = sample_source_points(splats, cmd.num_samples, crop_box=cmd.crop_box, seed=cmd.seed)
+        if cmd.target_yaw == "auto":
+            from cagegs_ns.targets import rotate_target_about_up, search_yaw
+
+            with timer.stage("search_yaw"):
+                yaw, scores = search_yaw(src_pts, target.points, up=cmd.source_up, seed=cmd.seed)
+                target = rotate_target_about_up(target, yaw, up=cmd.source_up)
+            report["target"]["yaw_search"] = {"chosen_deg": yaw, "chamfer_by_yaw_deg": scores}
+            listing = ", ".join(f"{k:g}°: {v:.5f}" for k, v in scores.items())
+            CONSOLE.print(f"[bold]target yaw[/bold] auto → {yaw:g}° (Chamfer by yaw: {listing})")
         learn_cfg = replace(
             cmd.learn, seed=cmd.seed, keep_target_scale=cmd.keep_target_scale or cmd.learn.keep_target_scale
         )

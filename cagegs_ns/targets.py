@@ -523,3 +523,75 @@ def sample_source_points(
     points = means[cand].to(torch.float64)
     _check_finite_and_spread(points.cpu().numpy(), "source samples")
     return points
+
+
+YAW_CANDIDATES = (0.0, 90.0, 180.0, 270.0)
+"""Yaws tried by :func:`search_yaw`: meshes from different sources usually differ by quarter turns
+about their up axis (``pairs.json`` lists 0, 90 and 270), and a cage deformation cannot rotate."""
+
+
+def rotation_about_up(yaw_deg: float, up: str | None = "y") -> np.ndarray:
+    """[3, 3] rotation by ``yaw_deg`` about the axis ``up`` of a frame (y: :func:`yaw_rotation`)."""
+    to_y = up_rotation(up)  # the frame's up axis → +y
+    return to_y.T @ yaw_rotation(yaw_deg) @ to_y
+
+
+def search_yaw(
+    source: Tensor,
+    target: Tensor,
+    up: str | None = "y",
+    candidates: tuple[float, ...] = YAW_CANDIDATES,
+    num_points: int = 4000,
+    seed: int = 0,
+) -> tuple[float, dict[float, float]]:
+    """The yaw of ``target`` about ``up`` that best matches ``source`` before any deformation.
+
+    Both sets are centred on their bounding boxes and divided by the diagonal (the ``pairs.json``
+    frame); each candidate yaw is scored by the Chamfer distance of ``num_points`` random points
+    of each set. Rotation is about the target's own bounding-box centre.
+
+    Args:
+        source: [P, 3] source samples.
+        target: [Q, 3] target points, already in the source's frame (up axis converted).
+        up: the up axis of that frame.
+        candidates: yaws in degrees.
+        num_points: points of each set used for the score.
+        seed: seed of the subset draw.
+
+    Returns:
+        (best yaw in degrees, {yaw: Chamfer distance}).
+    """
+    from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
+
+    if not candidates:
+        raise ValueError("search_yaw needs at least one candidate yaw")
+    gen = torch.Generator().manual_seed(seed)
+
+    def subset(x: Tensor) -> Tensor:
+        x = x.detach().to("cpu", torch.float64)
+        if x.shape[0] > num_points:
+            x = x[torch.randperm(x.shape[0], generator=gen)[:num_points]]
+        return normalise_points(x, mode="diagonal")[0]
+
+    src, tgt = subset(source), subset(target)
+    scores: dict[float, float] = {}
+    for yaw in candidates:
+        rot = torch.from_numpy(rotation_about_up(yaw, up))
+        scores[float(yaw)] = float(chamfer_distance(src, normalise_points(tgt @ rot.T, mode="diagonal")[0]))
+    best = min(scores, key=scores.__getitem__)
+    return best, scores
+
+
+def rotate_target_about_up(target: "TargetShape", yaw_deg: float, up: str | None = "y") -> "TargetShape":
+    """``target`` turned by ``yaw_deg`` about the axis ``up`` through its bounding-box centre."""
+    from dataclasses import replace
+
+    rot = torch.from_numpy(rotation_about_up(yaw_deg, up)).to(target.points.dtype)
+    pts = target.points
+    centre = 0.5 * (pts.amin(0) + pts.amax(0))
+    normals = target.normals
+    return replace(
+        target,
+        points=(pts - centre) @ rot.T + centre,
+        normals=None if normals is None else normals @ rot.T.to(normals.dtype),
+    )

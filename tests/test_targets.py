@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 from helpers_mesh import mesh_to_splats
 
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
@@ -17,7 +18,10 @@ from cagegs_ns.targets import (
     apply_frame,
     detect_target,
     load_target,
+    rotate_target_about_up,
+    rotation_about_up,
     sample_source_points,
+    search_yaw,
     up_rotation,
     yaw_rotation,
 )
@@ -412,3 +416,52 @@ def test_mesh_to_splats_helper_lays_flat_gaussians_in_the_faces():
     assert bool((s[:, 2] < 0.1 * s[:, 0]).all())
     pts, _ = trimesh.sample.sample_surface(mesh, 500, seed=0)
     np.testing.assert_allclose(splats.means.numpy(), pts, atol=1e-6)
+
+
+def _l_shape(num: int = 6000, seed: int = 0) -> Tensor:
+    """An asymmetric L of two boxes (no quarter-turn symmetry about any axis)."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.rand(num // 2, 3, generator=g, dtype=torch.float64) * torch.tensor([2.0, 0.4, 0.5])
+    b = torch.rand(num // 2, 3, generator=g, dtype=torch.float64) * torch.tensor([0.4, 1.0, 1.6])
+    return torch.cat([a, b])
+
+
+@pytest.mark.parametrize("up", ["y", "z"])
+@pytest.mark.parametrize("turn", [0.0, 90.0, 180.0, 270.0])
+def test_yaw_search_undoes_a_quarter_turn_about_the_up_axis(up, turn):
+    src = _l_shape()
+    turned = src @ torch.from_numpy(rotation_about_up(turn, up)).T + torch.tensor([3.0, -1.0, 2.0])
+    yaw, scores = search_yaw(src, turned, up=up)
+    assert sorted(scores) == [0.0, 90.0, 180.0, 270.0]
+    assert yaw == (360.0 - turn) % 360.0
+    back = rotate_target_about_up(
+        TargetShape(points=turned, normals=None, kind="points", path=Path("x")), yaw, up=up
+    ).points
+    a = normalise_points(src, mode="diagonal")[0]
+    b = normalise_points(back, mode="diagonal")[0]
+    assert float(chamfer_distance(a, b)) < 1e-3 * min(v for k, v in scores.items() if k != yaw)
+
+
+def test_rotation_about_up_turns_about_that_axis_only():
+    for up, axis in (("y", 1), ("z", 2), ("x", 0)):
+        rot = rotation_about_up(90.0, up)
+        e = np.zeros(3)
+        e[axis] = 1.0
+        assert np.allclose(rot @ e, e)
+        assert np.allclose(rot @ rot.T, np.eye(3)) and np.isclose(np.linalg.det(rot), 1.0)
+        assert not np.allclose(rot, np.eye(3))
+
+
+@pytest.mark.parametrize("index", [0, 5, 7, 8])
+def test_yaw_search_on_real_pairs_finds_the_listed_yaw(index):
+    """Chair, car (270), mug (90, z-up source) and cow (270) of pairs.json: the search, blind, lands
+    on the listed turn. (Near-symmetric shapes, the square tables and the airplane, have no clear
+    winner: there the search keeps the turn of lowest Chamfer, which need not be the listed one.)"""
+    path = SHARED / "pairs.json"
+    if not path.is_file():
+        pytest.skip("../shared/data is not here")
+    pair = json.loads(path.read_text())["pairs"][index]
+    src = load_target(SHARED / pair["source"], num_samples=8000, seed=0, up=pair["source_up"]).points
+    tgt = load_target(SHARED / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
+    yaw, scores = search_yaw(src, tgt)
+    assert yaw == float(pair["target_yaw_deg"]), scores

@@ -285,15 +285,16 @@ def fit_template(
     if float(half.amax()) <= 0:
         raise ValueError("cannot fit a cage around a single point")
 
-    tv = template.verts.to(torch.float64)
+    tv = template.verts.to(pts.device, torch.float64)
+    faces = template.faces.to(pts.device)
     t_center = 0.5 * (tv.amin(0) + tv.amax(0))
     t_half = 0.5 * (tv.amax(0) - tv.amin(0))
     verts = (tv - t_center) / t_half.amax()
     if anisotropic:
         aspect = torch.clamp(half / half.amax(), min=min_aspect)
         verts = verts * aspect
-    base = Cage(verts, template.faces)
-    origin = torch.zeros(3, dtype=torch.float64)
+    base = Cage(verts, faces)
+    origin = torch.zeros(3, dtype=torch.float64, device=pts.device)
     with torch.no_grad():
         rays = pts - center
         missed = (hit_faces(rays, base) < 0) & (rays.norm(dim=1) > 0)
@@ -302,7 +303,7 @@ def fit_template(
         gauge = radial_gauge(rays, base, origin)
     scale = float(gauge.amax()) * (1.0 + margin)
     scale = max(scale, 1e-12 * float(half.amax()))
-    cage = Cage(verts * scale + center, template.faces)
+    cage = Cage(verts * scale + center, faces)
     if is_convex(base):
         return cage  # the radial gauge is exact for a convex cage around its centre
     for _ in range(60):
@@ -310,5 +311,5 @@ def fit_template(
         if bool((wsum > 0).all()):
             return cage
         scale *= 1.05
-        cage = Cage(verts * scale + center, template.faces)
+        cage = Cage(verts * scale + center, faces)
     raise ValueError("could not fit the cage template around the samples (non-star-shaped template?)")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Tuple
+from typing import Literal, Optional, Tuple, Union
 
 import tyro
 
@@ -38,8 +38,10 @@ class DeformCommand:
     source_up: str = "y"
     """Up axis of the source run (nerfstudio's Blender scenes are z-up); with --target-up the target is
     rotated from its up axis to this one."""
-    target_yaw: float = 0.0
-    """Rotation of the target about its up axis in degrees, applied after --target-up."""
+    target_yaw: Union[float, Literal["auto"]] = 0.0
+    """Rotation of the target about its up axis in degrees, applied after --target-up; "auto" tries
+    0/90/180/270 about the source's up axis and keeps the one with the lowest Chamfer distance to the
+    source (written into deform_report.json)."""
     target_transform: Optional[Tuple[float, ...]] = None
     """Row-major 4x4 matrix (16 numbers) applied to the target after up/yaw."""
     target_camera: Optional[int] = None

@@ -38,6 +38,20 @@ if [ ! -f /tmp/stage_gsplat.done ]; then
   if [ -n "$SO" ]; then cp "$SO" /tmp/g.so; strip --strip-debug /tmp/g.so 2>/dev/null; xz -T16 -6 -c /tmp/g.so > $OUT/gsplat_cuda.so.xz; fi
   say "gsplat ready"
 fi
+[ -n "$STOP_AFTER_GSPLAT" ] && exit 0
+
+# Benchmarks that need no trained run (BENCH_PART=procedural runs only these, on a quiet GPU).
+bench_procedural() {
+  [ -f /tmp/stage_bench_proc.done ] && return 0
+  python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --sampled \
+    --out benchmarks/results/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
+  python3 benchmarks/bench_slider.py --device cuda 2>&1 | tail -6 | tee -a $LOG
+  [ -n "$BENCH_DEFORM" ] && python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled 2>&1 | tail -12 | tee -a $LOG
+  [ -n "$SCALE" ] && python3 benchmarks/bench_scale.py --device cuda --n $SCALE 2>&1 | tail -6 | tee -a $LOG
+  touch /tmp/stage_bench_proc.done
+  say "benchmarked (procedural)"
+}
+[ "$BENCH_PART" = procedural ] && { bench_procedural; exit 0; }
 
 RUNS=/tmp/runs
 SRC=$RUNS/lego/splatfacto/src/config.yml
@@ -95,12 +109,12 @@ if [ ! -f /tmp/stage_render.done ]; then
   say "rendered"
 fi
 
+[ -n "$SKIP_BENCH" ] && { say "bench skipped (SKIP_BENCH)"; exit 0; }
+PART=${BENCH_PART:-all}  # real: only the benchmarks on the trained lego; all: both
+[ "$PART" != real ] && bench_procedural
+[ "$PART" = procedural ] && exit 0
 if [ ! -f /tmp/stage_bench.done ]; then
   python3 benchmarks/bench_e2e.py --device cuda --config $SRC --target $K/known_target.npy --sampled 2>&1 | tail -4 | tee -a $LOG
-  python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --sampled \
-    --out benchmarks/results/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
-  python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled 2>&1 | tail -12 | tee -a $LOG
-  python3 benchmarks/bench_slider.py --device cuda 2>&1 | tail -6 | tee -a $LOG
   python3 scripts/gpu/silhouette.py $SRC benchmarks/results/silhouette_cuda.json --up z 2>&1 | tail -6 | tee -a $LOG
   touch /tmp/stage_bench.done
   say "benchmarked"

@@ -39,6 +39,7 @@ if [ ! -f /tmp/fid_stage_data.done ]; then
   [ -f $F/data/bench.json ] && touch /tmp/fid_stage_data.done
   say "dataset"
 fi
+[ -n "$FID_ONLY_DATA" ] && exit 0
 
 if [ ! -f /tmp/fid_stage_train.done ]; then
   ITERS=${ITERS:-5000}
