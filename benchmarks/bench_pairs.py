@@ -9,6 +9,12 @@ with the protocol's target samples (seed 1) after up/yaw and bbox-diagonal norma
 
 Run: ``python benchmarks/bench_pairs.py [--machine NAME] [--pairs 0,3] [--threads 2] [--device cpu]``.
 Writes ``benchmarks/results/pairs_<machine>.json`` and ``.md``.
+
+``--pairs-file benchmarks/unseen_pairs.json`` runs pairs of the same categories that tuning never
+saw (same protocol; paths relative to ``../shared/data``). Their ``target_yaw_deg`` is ``"auto"``:
+the quarter turn is chosen blind by ``cagegs_ns.targets.search_yaw`` (what ``--target-yaw auto``
+does) and used for both the identity baseline and ours; the identity baseline is computed here.
+Writes ``benchmarks/results/<file stem>_<machine>.json`` and ``.md``.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
 from cagegs_ns.eval.metrics import protocol_chamfer  # noqa: E402
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked  # noqa: E402
-from cagegs_ns.targets import apply_frame, load_target, sample_source_points  # noqa: E402
+from cagegs_ns.targets import apply_frame, load_target, sample_source_points, search_yaw  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 
@@ -70,7 +76,12 @@ def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
         splats = mesh_to_splats(*load_mesh(DATA / pair["source"]), num=60000, seed=123)
     learn_src = sample_source_points(splats, 30000, seed=0).numpy()
     learn_src = torch.from_numpy(apply_frame(learn_src, None, up=pair["source_up"])[0])
-    frame = dict(up=pair["target_up"], yaw_deg=pair["target_yaw_deg"])
+    yaw = pair["target_yaw_deg"]
+    if yaw == "auto":
+        eval_src0 = load_target(DATA / pair["source"], num_samples=8000, seed=0, up=pair["source_up"]).points
+        eval_tgt0 = load_target(DATA / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
+        yaw = search_yaw(eval_src0, eval_tgt0)[0]
+    frame = dict(up=pair["target_up"], yaw_deg=yaw)
     learn_tgt = load_target(DATA / pair["target"], num_samples=30000, seed=7, **frame).points
     t_load = time.perf_counter() - t0
 
@@ -82,10 +93,12 @@ def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
     eval_tgt = load_target(DATA / pair["target"], num_samples=20000, seed=1, **frame).points.to(device)
     phi, wsum = mean_value_coordinates_chunked(eval_src, result.cage_src.verts, result.cage_src.faces)
     deformed = phi @ result.cage_dst.verts
+    cd_before = protocol_chamfer(eval_src, eval_tgt)
     return {
         "pair": f"{pair['category']}: {Path(pair['source']).stem} -> {Path(pair['target']).stem}",
-        "cd_identity_baseline": pair["cd_identity_baseline"],
-        "cd_before": protocol_chamfer(eval_src, eval_tgt),
+        "target_yaw_deg": yaw,
+        "cd_identity_baseline": pair.get("cd_identity_baseline", round(cd_before, 5)),
+        "cd_before": cd_before,
         "cd_after": protocol_chamfer(deformed, eval_tgt),
         "seconds_learn": result.timings["total"],
         "seconds_load": t_load,
@@ -102,6 +115,9 @@ def main() -> None:
         "--machine", default=None, help="name in the results file names (default: CPU/GPU model)"
     )
     parser.add_argument("--pairs", default=None, help="comma-separated pair indices (default: all)")
+    parser.add_argument(
+        "--pairs-file", type=Path, default=None, help="pairs JSON (default: ../shared/data/pairs.json)"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--steps", type=int, default=None, help="override CageLearnConfig.num_steps")
@@ -114,7 +130,9 @@ def main() -> None:
     cfg = CageLearnConfig(device=args.device)
     if args.steps is not None:
         cfg.num_steps = args.steps
-    pairs = json.loads((DATA / "pairs.json").read_text())["pairs"]
+    pairs_file = args.pairs_file or DATA / "pairs.json"
+    pairs = json.loads(pairs_file.read_text())["pairs"]
+    stem = "pairs" if args.pairs_file is None else pairs_file.stem
     indices = [int(i) for i in args.pairs.split(",")] if args.pairs else list(range(len(pairs)))
 
     rows = []
@@ -139,26 +157,26 @@ def main() -> None:
         "config": asdict(cfg),
         "protocol": "pairs.json: sampling seeds 0/1, up/yaw, bbox-diagonal normalisation, squared-L2 Chamfer (sum of means)",
     }
-    (out / f"pairs_{machine}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    (out / f"{stem}_{machine}.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     lines = [
-        f"# Dev pairs — {machine} ({args.device}, {args.threads} threads, torch {torch.__version__})",
+        f"# {'Dev pairs' if args.pairs_file is None else 'Pairs of ' + pairs_file.name} — {machine} ({args.device}, {args.threads} threads, torch {torch.__version__})",
         "",
         f"Default `CageLearnConfig` ({cfg.num_steps} steps, batch {cfg.batch_size}). CD: pairs.json protocol.",
         f"Load average (1/5/15 min) at start {meta['load_average_1_5_15min']}, at end {meta['load_average_at_end']}: "
         "seconds on a shared machine are upper bounds.",
         "",
-        "| # | pair | CD identity (pairs.json) | CD before (ours) | CD after | after / identity | seconds |",
-        "|---|---|---|---|---|---|---|",
+        "| # | pair | yaw | CD identity (pairs.json) | CD before (ours) | CD after | after / identity | seconds |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['index']} | {r['pair']} | {r['cd_identity_baseline']:.5f} | {r['cd_before']:.5f} | "
+            f"| {r['index']} | {r['pair']} | {r['target_yaw_deg']:g} | {r['cd_identity_baseline']:.5f} | {r['cd_before']:.5f} | "
             f"{r['cd_after']:.5f} | {r['ratio']:.2f} | {r['seconds_learn']:.1f} |"
         )
     if rows:
         mean_ratio = sum(r["ratio"] for r in rows) / len(rows)
         lines += ["", f"Mean after / identity: {mean_ratio:.2f}; worst: {max(r['ratio'] for r in rows):.2f}."]
-    (out / f"pairs_{machine}.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}_{machine}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -326,3 +326,27 @@ def test_inverted_cage_warns_with_count(example_run, affine_cages, tmp_path, cap
     assert "det J <= 0" in err and "2,000" in err
     _, out, _ = load_splatfacto_checkpoint(find_latest_checkpoint(_latest_run(tmp_path / "o")))
     assert torch.isfinite(out.scales).all() and torch.isfinite(out.quats).all()
+
+
+def test_target_yaw_auto_finds_the_quarter_turn(tmp_path, source, capsys):
+    """A target that is the source turned 90° about y: --target-yaw auto turns it back (270°)."""
+    import numpy as np
+
+    from cagegs_ns.io.ply import read_gaussian_ply, write_gaussian_ply
+    from cagegs_ns.targets import rotation_about_up
+
+    ply = tmp_path / "in.ply"
+    write_gaussian_ply(ply, source)
+    # An asymmetric target: the source's means stretched along x, then turned by 90° about +y.
+    pts = source.means.double().numpy() * np.array([1.6, 1.0, 0.7])
+    target = tmp_path / "target.npy"
+    np.save(target, pts @ rotation_about_up(90.0, "y").T)
+    out = tmp_path / "out.ply"
+    capsys.readouterr()
+    rc = _run(["--load-ply", str(ply), "--target", str(target), "--target-yaw", "auto",
+               "--output-ply", str(out), "--device", "cpu", "--learn.num-steps", "5"])  # fmt: skip
+    captured = capsys.readouterr()
+    printed = " ".join((captured.out + captured.err).split())
+    assert rc == 0
+    assert "target yaw auto → 270°" in printed, printed
+    assert torch.isfinite(read_gaussian_ply(out).means).all()

@@ -27,12 +27,18 @@ if [ ! -f /tmp/all.started ]; then
     echo ok > /tmp/all.finished
   " > /tmp/all.log 2>&1 < /dev/null &
 fi
+snapshot() {
+  mkdir -p $J/now && cp -r benchmarks/results $J/now/ 2>/dev/null
+  for r in /tmp/runs/lego/cagegs/*/ /tmp/fid/runs/fid/cagegs/*/; do [ -f $r/deform_report.json ] && cp $r/deform_report.json $J/now/$(basename $r).json; done
+  tar czf $OUT/gpu.tgz.part -C $J . 2>/dev/null && mv $OUT/gpu.tgz.part $OUT/gpu.tgz
+}
+# Poll; a snapshot every minute, so a call cut at its limit still brings back what was done.
 T0=$(date +%s)
-while [ ! -f /tmp/all.finished ] && [ $(( $(date +%s) - T0 )) -lt ${POLL:-540} ]; do sleep 5; done
+while [ ! -f /tmp/all.finished ] && [ $(( $(date +%s) - T0 )) -lt ${POLL:-540} ]; do
+  sleep 5; [ $(( ($(date +%s) - T0) % 60 )) -lt 5 ] && snapshot
+done
 echo "finished: $(cat /tmp/all.finished 2>/dev/null || echo no)"
 tail -n 4 $J/*.txt 2>/dev/null
 tail -n 3 /tmp/all.log /tmp/train.log /tmp/fid_train.log 2>/dev/null
-mkdir -p $J/now && cp -r benchmarks/results $J/now/ 2>/dev/null
-for r in /tmp/runs/lego/cagegs/*/ /tmp/fid/runs/fid/cagegs/*/; do [ -f $r/deform_report.json ] && cp $r/deform_report.json $J/now/$(basename $r).json; done
-tar czf $OUT/gpu.tgz -C $J . 2>/dev/null
+snapshot
 ls -la $J
