@@ -253,6 +253,7 @@ CASES = [
      "must match"),
     ("half_manual", ["--load-config", "{run}", "--source-cage", "{d}/tet.obj"], "both"),
     ("nan_lambda", ["--load-config", "{run}", "--target", "{d}/tet.obj", "--interpolation", "nan"], "finite"),
+    ("nan_yaw", ["--load-config", "{run}", "--target", "{d}/tet.obj", "--target-yaw", "nan"], "finite"),
     ("no_target", ["--load-config", "{run}"], "nothing to deform"),
     ("two_sources", ["--load-config", "{run}", "--load-ply", "{d}/x.ply", "--target", "{d}/tet.obj"], "exactly one"),
     ("inside_source", ["--load-config", "{run}", "--target", "{d}/tet.obj", "--output-dir", "{rundir}/x"], "inside"),

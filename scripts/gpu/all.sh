@@ -9,7 +9,8 @@
 #      (end to end 200k / 1M, slider; BENCH_DEFORM=1 and SCALE=N add stages and 10M) on a quiet GPU,
 #   2. e2e.sh (lego: train → deform → render grids) beside fidelity.sh (truck: train → deform → eval),
 #   3. the benchmarks that need the trained lego (end to end on it, silhouette fit).
-# Knobs: ITERS (lego, 3000), FID_ITERS (3000), BENCH_DEFORM, SCALE, POLL (540).
+# Knobs: ITERS (lego, 3000), FID_ITERS (3000), NO_FID (skip fidelity), QUICK (e2e: ours and
+# position-only only), BENCH_DEFORM, SCALE, POLL (540).
 cd "$(dirname "$0")/../.."
 J=/tmp/gpu_out
 if [ ! -f /tmp/all.started ]; then
@@ -21,7 +22,7 @@ if [ ! -f /tmp/all.started ]; then
     [ -f /tmp/stage_gsplat.done ] || { echo 'no gsplat' > /tmp/all.finished; exit 1; }
     BENCH_PART=procedural bash scripts/gpu/e2e.sh > $J/bench_proc.txt 2>&1
     SKIP_BENCH=1 ITERS=\${ITERS:-3000} bash scripts/gpu/e2e.sh > $J/e2e_run.txt 2>&1 &
-    ITERS=\${FID_ITERS:-3000} bash scripts/gpu/fidelity.sh > $J/fid_run.txt 2>&1 &
+    [ -z \"\$NO_FID\" ] && ITERS=\${FID_ITERS:-3000} bash scripts/gpu/fidelity.sh > $J/fid_run.txt 2>&1 &
     wait
     BENCH_PART=real bash scripts/gpu/e2e.sh > $J/bench_run.txt 2>&1
     echo ok > /tmp/all.finished
