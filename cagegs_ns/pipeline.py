@@ -517,6 +517,7 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
                 files=files,
                 report=_jsonable(report),
                 interpolation=cmd.interpolation,
+                rotate_sh=settings.rotate_sh,
             )
     if cmd.output_ply is not None:
         with timer.stage("write_ply"):

@@ -293,6 +293,37 @@ def test_slider_fast_float32_path(cage_run):
         _assert_at_lambda(model, src, lam, cov_rtol=1e-5)
 
 
+@pytest.mark.parametrize("fast", [False, True])
+def test_slider_keeps_sh_of_runs_written_without_sh_rotation(cage_run, example_run, tmp_path, fast):
+    """A run written with rotate_sh=False (`--no-rotate-sh`, `--covariance keep`) records it in its
+    model config, and the slider then moves centres and covariances but leaves the SH as they are."""
+    import yaml
+
+    from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+    from cagegs_ns.io.run_writer import write_run
+
+    _, _, state, _ = cage_run
+    _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(example_run))
+    buffers = {k[len("_model.") :]: v for k, v in state.items() if k.startswith("_model.cage_")}
+    config = write_run(
+        example_run, tmp_path / "o", "scene", splats, timestamp="t", extra_buffers=buffers,
+        interpolation=RUN_LAMBDA, rotate_sh=False,
+    )  # fmt: skip
+    assert "rotate_sh: false" in config.read_text()
+    yaml.load(config.read_text(), Loader=yaml.Loader)  # still a loadable config
+    model = _load(config).model
+    assert model.config.rotate_sh is False
+    model.config.slider_precision = "float32" if fast else "float64"
+    src_rest = model.cage_source_features_rest.clone()
+    model.set_interpolation(0.5)
+    exp = _expected({k: v for k, v in splats.as_dict().items()}, 0.5)
+    torch.testing.assert_close(model.means.double(), exp["means"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(model.features_rest.detach(), src_rest)
+    model.config.rotate_sh = True  # the same model with rotation on does change them
+    model.set_interpolation(0.25)
+    assert (model.features_rest.detach() - src_rest).abs().max() > 1e-3
+
+
 def test_plain_splatfacto_checkpoint_loads_with_cage_controls_hidden(cage_run):
     _, src, _, plain_path = cage_run
     model = _load(plain_path).model

@@ -136,6 +136,7 @@ def write_run(
     report: dict[str, Any] | None = None,
     source_ckpt: dict[str, Any] | None = None,
     interpolation: float | None = None,
+    rotate_sh: bool | None = None,
 ) -> Path:
     """Write `splats` as a new nerfstudio run that ns-viewer / ns-export / eval_setup open.
 
@@ -159,6 +160,8 @@ def write_run(
         source_ckpt: the already loaded source checkpoint dict, to skip reading it again.
         interpolation: the deformation λ the run was written at; stored in the model config's
             `interpolation` field when it has one (CageGSModelConfig) and in the report.
+        rotate_sh: whether the run's SH were rotated; stored in the model config's `rotate_sh`
+            field when it has one, so the viewer's λ slider does the same.
 
     Returns:
         The new run's config.yml path.
@@ -217,6 +220,8 @@ def write_run(
     )
     if interpolation is not None and hasattr(cfg.pipeline.model, "interpolation"):
         cfg.pipeline.model.interpolation = float(interpolation)
+    if rotate_sh is not None and hasattr(cfg.pipeline.model, "rotate_sh"):
+        cfg.pipeline.model.rotate_sh = bool(rotate_sh)
     model_sh = int(cfg.pipeline.model.sh_degree)
     if model_sh != splats.sh_degree:
         raise ValueError(

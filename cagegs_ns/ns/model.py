@@ -79,6 +79,9 @@ class CageGSModelConfig(SplatfactoModelConfig):
     """Range of the viewer's λ slider (λ < 0 and λ > 1 extrapolate the deformation)."""
     slider_step: float = 0.01
     """Step of the viewer's λ slider."""
+    rotate_sh: bool = True
+    """Rotate the SH colour by the polar rotation of J(λ) when λ changes (False for runs written with
+    `ns-cage-deform --no-rotate-sh` or `--covariance keep`, so the slider matches the run)."""
     slider_precision: Literal["auto", "float32", "float64"] = "auto"
     """Maths of the λ update: "float64" = `apply_deformation` (float64 reference, torch SVD),
     "float32" = `apply_deformation_fast` (float32, Jacobi SVD), "auto" = float32 on CUDA, float64 on
@@ -239,7 +242,12 @@ class CageGSModel(SplatfactoModel):
             raise ValueError(f"interpolation must be finite, got {lam}")
         with torch.no_grad():
             out = deform_at_lambda(
-                lam, self.source_splats(), self.cage_deformed_means, self.cage_jacobian, self._use_fast_path()
+                lam,
+                self.source_splats(),
+                self.cage_deformed_means,
+                self.cage_jacobian,
+                self._use_fast_path(),
+                rotate_sh=self.config.rotate_sh,
             )
             for name in ("means", "quats", "scales", "features_rest"):
                 self.gauss_params[name].copy_(getattr(out, name))
@@ -354,7 +362,12 @@ class CageGSModel(SplatfactoModel):
 
 
 def deform_at_lambda(
-    lam: float, source: Splats, deformed_means: Tensor, jacobian: Tensor, fast: bool = False
+    lam: float,
+    source: Splats,
+    deformed_means: Tensor,
+    jacobian: Tensor,
+    fast: bool = False,
+    rotate_sh: bool = True,
 ) -> Splats:
     """Gaussians deformed by the λ-interpolated cage map (DESIGN §4, §7), via `cagegs_ns.ops.deform`.
 
@@ -368,17 +381,19 @@ def deform_at_lambda(
         jacobian: [N, 3, 3] J = ∂μ'/∂μ at λ = 1.
         fast: `apply_deformation_fast` (maths in the inputs' dtype: Jacobi SVD, 12 SH directions)
             instead of the float64 reference `apply_deformation`.
+        rotate_sh: rotate features_rest by the polar rotation of J(λ) (False keeps the source's).
 
     Returns:
         The Gaussians at λ, in the dtypes and on the device of `source`.
     """
-    from cagegs_ns.ops.deform import DeformField, apply_deformation, apply_deformation_fast
+    from cagegs_ns.ops.deform import DeformField, DeformSettings, apply_deformation, apply_deformation_fast
 
+    settings = DeformSettings(rotate_sh=rotate_sh)
     if fast:
-        return apply_deformation_fast(source, deformed_means, jacobian, lam)
+        return apply_deformation_fast(source, deformed_means, jacobian, lam, settings)
     every = torch.ones(source.num, dtype=torch.bool, device=source.means.device)
     field = DeformField(deformed_means=deformed_means, jacobian=jacobian, inside=every, finite=every)
-    return apply_deformation(source, field, lam)[0]
+    return apply_deformation(source, field, lam, settings)[0]
 
 
 # ---------------------------------------------------------------------- run writer
