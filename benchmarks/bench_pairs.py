@@ -20,6 +20,7 @@ Writes ``benchmarks/results/<file stem>_<machine>.json`` and ``.md``.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import platform
@@ -121,6 +122,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--steps", type=int, default=None, help="override CageLearnConfig.num_steps")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE",
+        help="override any CageLearnConfig field (Python literal), e.g. --set refine_steps=200",
+    )  # fmt: skip
+    parser.add_argument("--tag", default="", help="suffix of the results file names")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -130,9 +136,14 @@ def main() -> None:
     cfg = CageLearnConfig(device=args.device)
     if args.steps is not None:
         cfg.num_steps = args.steps
+    for item in args.set:
+        name, _, value = item.partition("=")
+        if not hasattr(cfg, name):
+            raise SystemExit(f"--set: CageLearnConfig has no field {name!r}")
+        setattr(cfg, name, ast.literal_eval(value))
     pairs_file = args.pairs_file or DATA / "pairs.json"
     pairs = json.loads(pairs_file.read_text())["pairs"]
-    stem = "pairs" if args.pairs_file is None else pairs_file.stem
+    stem = ("pairs" if args.pairs_file is None else pairs_file.stem) + args.tag
     indices = [int(i) for i in args.pairs.split(",")] if args.pairs else list(range(len(pairs)))
 
     rows = []
@@ -161,7 +172,8 @@ def main() -> None:
     lines = [
         f"# {'Dev pairs' if args.pairs_file is None else 'Pairs of ' + pairs_file.name} — {machine} ({args.device}, {args.threads} threads, torch {torch.__version__})",
         "",
-        f"Default `CageLearnConfig` ({cfg.num_steps} steps, batch {cfg.batch_size}). CD: pairs.json protocol.",
+        f"`CageLearnConfig` ({cfg.num_steps} network steps + {cfg.refine_steps} refinement steps, batch {cfg.batch_size}"
+        + (f"; overrides {args.set}" if args.set else "") + "). CD: pairs.json protocol.",
         f"Load average (1/5/15 min) at start {meta['load_average_1_5_15min']}, at end {meta['load_average_at_end']}: "
         "seconds on a shared machine are upper bounds.",
         "",

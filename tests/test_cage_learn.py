@@ -293,7 +293,7 @@ def test_enclosure_loss_pushes_the_cage_out_of_the_samples():
 # learning
 # --------------------------------------------------------------------------------------------------
 
-_FAST = dict(num_steps=12, batch_size=256, encoder_points=256, eval_samples=500, bottleneck=64)
+_FAST = dict(num_steps=12, refine_steps=6, batch_size=256, encoder_points=256, eval_samples=500, bottleneck=64)
 
 
 def test_learning_is_deterministic_with_the_seed():
@@ -317,7 +317,8 @@ def test_learning_result_fields_and_progress_bar(capsys):
     src = _blob(1000, 0) * 4.0 + 10.0
     tgt = _blob(1000, 1, aspect=(1.3, 0.5, 0.4))
     r = learn_cages(src, tgt, CageLearnConfig(**_FAST), progress=True)
-    assert len(r.losses) == _FAST["num_steps"] and {"chamfer", "total"} <= set(r.losses[-1])
+    assert len(r.losses) == _FAST["num_steps"] + _FAST["refine_steps"]
+    assert {"chamfer", "total"} <= set(r.losses[-1]) and r.losses[-1]["stage"] == 2.0
     assert r.cage_src.verts.shape == (42, 3) and torch.equal(r.cage_src.faces, r.cage_dst.faces)
     # The source cage sits in the source's world frame around the source samples.
     _, wsum = mean_value_coordinates_chunked(src, r.cage_src.verts, r.cage_src.faces)
@@ -326,6 +327,23 @@ def test_learning_result_fields_and_progress_bar(capsys):
     assert set(r.timings) >= {"setup", "learn", "eval", "total"}
     assert r.config["num_steps"] == _FAST["num_steps"]
     assert "cage" in capsys.readouterr().out
+
+
+def test_refinement_stage_lowers_the_chamfer_and_keeps_the_source_cage():
+    """The second stage moves only C_s→t, and its result fits the target better than the network's."""
+    src, tgt = _chair_points(3000, seed=0), _blob(3000, 1, aspect=(1.0, 1.3, 0.5))
+    base = dict(_FAST, num_steps=60, batch_size=512)
+    plain = learn_cages(src, tgt, CageLearnConfig(**{**base, "refine_steps": 0}), progress=False)
+    refined = learn_cages(src, tgt, CageLearnConfig(**{**base, "refine_steps": 120}), progress=False)
+    assert torch.equal(plain.cage_src.verts, refined.cage_src.verts)
+    assert len(plain.losses) == 60 and len(refined.losses) == 180
+
+    def cd(r) -> float:
+        phi, _ = mean_value_coordinates_chunked(src, r.cage_src.verts, r.cage_src.faces)
+        moved = normalise_points(phi @ r.cage_dst.verts, "maxabs")[0]
+        return float(chamfer_distance(moved, normalise_points(tgt, "maxabs")[0]))
+
+    assert cd(refined) < 0.9 * cd(plain), (cd(plain), cd(refined))
 
 
 def test_source_normals_feed_the_normal_term():

@@ -91,6 +91,18 @@ class CageLearnConfig:
     """Weight of the symmetry loss when enabled (NeuralCage readme ``--sym_weight 0.5``)."""
     knn: int = L.NEURALCAGE_KNN
     """Patch size of the normal and p2f terms (NeuralCage: 16)."""
+    refine_steps: int = 200
+    """Steps of a second stage that optimises the deformed cage's vertices directly, the learned
+    source cage fixed (ours; 0 disables it): the network's output is the start, the losses are the
+    same minus the source-cage terms (the source samples' coordinates are then computed once, so a
+    step costs a fraction of a network step). Measured (pairs.json protocol, CD after / identity,
+    without → with it): dev pairs mean 0.43 → 0.35 and worst 0.81 → 0.70; unseen pairs
+    (benchmarks/unseen_pairs.json) mean 0.43 → 0.30 and worst 0.69 → 0.56; 19 of the 20 pairs
+    improve, ChairNoArms2 → ChairNoArms9 gets worse (0.54 → 0.60). About +10 s a pair on one CPU
+    core."""
+    refine_lr: float = 5e-3
+    """Adam learning rate of the refinement stage (normalised frame, cage vertices; 2e-3 measured
+    less effective on the table and car pairs)."""
     eval_samples: int = 5000
     """Points of each set used for the Chamfer before/after report (ours)."""
     keep_target_scale: bool = False
@@ -113,7 +125,8 @@ class LearnedCages:
         losses: per step, the weighted loss terms and their sum (``"total"``).
         chamfer_before: Chamfer distance of source vs target, normalised frame.
         chamfer_after: Chamfer distance of deformed source vs target, normalised frame.
-        timings: seconds per stage (``setup``, ``learn``, ``eval``, ``total``).
+        timings: seconds per stage (``setup``, ``learn`` (both stages), ``refine`` (the second
+            stage alone), ``eval``, ``total``) and ``per_step`` (one network step).
         source_center, source_scale, target_center, target_scale: the normalisations
             (``normalised = (world - center) / scale``).
         outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
@@ -226,6 +239,41 @@ def _loss_terms(
             sym = sym + L.symmetry_loss(cage_src, cfg.symmetry)
         terms["sym"] = cfg.symmetry_weight * sym
     return terms
+
+
+def _refine_deformed_cage(
+    cfg: CageLearnConfig,
+    pool: Tensor,
+    pool_normals: Tensor | None,
+    tgt: Tensor,
+    cage_src: Tensor,
+    cage_dst: Tensor,
+    faces: Tensor,
+    gen: torch.Generator,
+    history: list[dict[str, float]],
+) -> Tensor:
+    """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame)."""
+    device = pool.device
+    phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
+    verts = torch.nn.Parameter(cage_dst.clone())
+    optim = torch.optim.Adam([verts], lr=cfg.refine_lr)
+    for step in range(cfg.refine_steps):
+        frac = step / max(1, cfg.refine_steps)
+        for g in optim.param_groups:  # the first stage's schedule
+            g["lr"] = cfg.refine_lr * cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
+        bi = _subset(pool.shape[0], cfg.batch_size, gen, device)
+        ti = _subset(tgt.shape[0], cfg.batch_size, gen, device)
+        ns = None if pool_normals is None else pool_normals[bi]
+        terms = _loss_terms(cfg, pool[bi], tgt[ti], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns)
+        total = torch.stack([v.to(torch.float64) for v in terms.values()]).sum()
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+        record = {k: float(v.detach()) for k, v in terms.items()}
+        record["total"] = float(total.detach())
+        record["stage"] = 2.0
+        history.append(record)
+    return verts.detach()
 
 
 def learn_cages(
@@ -345,12 +393,16 @@ def learn_cages(
             if progress:
                 text = " ".join(f"{k} {v:.3g}" for k, v in record.items())
                 bar.update(task, completed=step + 1, terms=text)
+    with torch.no_grad():
+        cage_src, cage_dst = net(enc_src, enc_tgt)
+        cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
+    t_network = time.perf_counter() - t1
+    if cfg.refine_steps > 0:
+        cage_dst = _refine_deformed_cage(cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, history)
     t_learn = time.perf_counter() - t1
 
     t2 = time.perf_counter()
     with torch.no_grad():
-        cage_src, cage_dst = net(enc_src, enc_tgt)
-        cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
         ei = _subset(src.shape[0], cfg.eval_samples, gen, device)
         ej = _subset(tgt.shape[0], cfg.eval_samples, gen, device)
         phi_e, w_e = mean_value_coordinates_chunked(src[ei], cage_src, faces, chunk_elements=1 << 19)
@@ -374,7 +426,8 @@ def learn_cages(
             "learn": t_learn,
             "eval": t_eval,
             "total": time.perf_counter() - t0,
-            "per_step": t_learn / max(1, cfg.num_steps),
+            "refine": t_learn - t_network,
+            "per_step": t_network / max(1, cfg.num_steps),
         },
         source_center=s_center,
         source_scale=s_scale,

@@ -95,8 +95,12 @@ def render_report(
             ax.tick_params(labelsize=7)
     ax = fig.add_subplot(grid[3, :])
     if learned.losses:
-        keys = sorted({k for rec in learned.losses for k in rec})
+        keys = sorted({k for rec in learned.losses for k in rec} - {"stage"})
         steps = np.arange(len(learned.losses))
+        refine = [i for i, rec in enumerate(learned.losses) if rec.get("stage") == 2.0]
+        if refine:  # the second stage: deformed-cage vertices optimised directly
+            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
+            ax.text(refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7)
         for k in keys:
             vals = np.array([rec.get(k, np.nan) for rec in learned.losses], dtype=np.float64)
             style = dict(color="k", lw=1.6, ls="--") if k == "total" else dict(lw=1.0)
