@@ -173,7 +173,8 @@ def main() -> None:
         f"# {'Dev pairs' if args.pairs_file is None else 'Pairs of ' + pairs_file.name} — {machine} ({args.device}, {args.threads} threads, torch {torch.__version__})",
         "",
         f"`CageLearnConfig` ({cfg.num_steps} network steps + {cfg.refine_steps} refinement steps, batch {cfg.batch_size}"
-        + (f"; overrides {args.set}" if args.set else "") + "). CD: pairs.json protocol.",
+        + (f"; overrides {args.set}" if args.set else "")
+        + "). CD: pairs.json protocol.",
         f"Load average (1/5/15 min) at start {meta['load_average_1_5_15min']}, at end {meta['load_average_at_end']}: "
         "seconds on a shared machine are upper bounds.",
         "",

@@ -115,4 +115,6 @@ class Cage:
         return Cage(verts, self.faces)
 
     def to(self, *args, **kwargs) -> Cage:
-        return Cage(self.verts.to(*args, **kwargs), self.faces.to(device=self.verts.to(*args, **kwargs).device))
+        return Cage(
+            self.verts.to(*args, **kwargs), self.faces.to(device=self.verts.to(*args, **kwargs).device)
+        )

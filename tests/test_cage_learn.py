@@ -293,7 +293,9 @@ def test_enclosure_loss_pushes_the_cage_out_of_the_samples():
 # learning
 # --------------------------------------------------------------------------------------------------
 
-_FAST = dict(num_steps=12, refine_steps=6, batch_size=256, encoder_points=256, eval_samples=500, bottleneck=64)
+_FAST = dict(
+    num_steps=12, refine_steps=6, batch_size=256, encoder_points=256, eval_samples=500, bottleneck=64
+)
 
 
 def test_learning_is_deterministic_with_the_seed():
@@ -482,3 +484,17 @@ def test_dev_pair_beats_the_identity_baseline(index):
     assert round(before, 5) == pair["cd_identity_baseline"]
     assert after <= 0.6 * pair["cd_identity_baseline"]
     assert math.isfinite(r.chamfer_after) and r.chamfer_after < r.chamfer_before
+
+
+def test_batches_drawn_up_front_follow_the_per_step_order():
+    """`_draw_batches` gives exactly the subsets that per-step draws would (same generator order)."""
+    from cagegs_ns.cage.learn import _draw_batches, _subset
+
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, b = _draw_batches(7, 500, 300, 64, g1, torch.device("cpu"))
+    for step in range(7):
+        assert torch.equal(a[step], _subset(500, 64, g2, torch.device("cpu")))
+        assert torch.equal(b[step], _subset(300, 64, g2, torch.device("cpu")))
+    assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
+    small, _ = _draw_batches(2, 10, 300, 64, g1, torch.device("cpu"))  # fewer points than a batch
+    assert torch.equal(small[0], torch.arange(10))

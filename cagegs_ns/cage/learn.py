@@ -170,6 +170,56 @@ def _subset(num: int, size: int, gen: torch.Generator, device: torch.device) -> 
     return torch.randperm(num, generator=gen, device="cpu")[:size].to(device)
 
 
+def _draw_batches(
+    steps: int, num_a: int, num_b: int, size: int, gen: torch.Generator, device: torch.device
+) -> tuple[Tensor, Tensor]:
+    """Per-step subsets of two sets for ``steps`` steps, drawn (on the CPU generator, in the order
+    a, b, a, b, ...) up front and copied to ``device`` once: no host-device copy inside the loop."""
+    a, b = [], []
+    for _ in range(steps):
+        a.append(_subset(num_a, size, gen, torch.device("cpu")))
+        b.append(_subset(num_b, size, gen, torch.device("cpu")))
+    if not steps:
+        empty = torch.zeros(0, 0, dtype=torch.long, device=device)
+        return empty, empty
+    return torch.stack(a).to(device), torch.stack(b).to(device)
+
+
+LOG_EVERY = 10
+"""Steps between reads of the loss values (each read waits for the GPU; the history keeps every step)."""
+
+
+class _LossLog:
+    """Per-step loss terms kept as tensors and turned into floats every ``LOG_EVERY`` steps, so a
+    CUDA loop is not synchronised at every step; also drives the progress bar."""
+
+    def __init__(self, history: list[dict[str, float]], bar, task, extra: dict[str, float] | None = None):
+        self.history, self.bar, self.task, self.extra = history, bar, task, extra or {}
+        self.pending: list[dict[str, Tensor]] = []
+
+    def add(self, terms: dict[str, Tensor], total: Tensor) -> None:
+        self.pending.append({**{k: v.detach() for k, v in terms.items()}, "total": total.detach()})
+        if len(self.pending) >= LOG_EVERY:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        keys = [list(rec) for rec in self.pending]
+        flat = torch.stack([v.to(torch.float64) for rec in self.pending for v in rec.values()]).tolist()
+        i = 0
+        for names in keys:
+            record = dict(zip(names, flat[i : i + len(names)], strict=True))
+            i += len(names)
+            record.update(self.extra)
+            self.history.append(record)
+        self.pending = []
+        last = {k: v for k, v in self.history[-1].items() if k != "stage"}
+        self.bar.update(
+            self.task, completed=len(self.history), terms=" ".join(f"{k} {v:.3g}" for k, v in last.items())
+        )
+
+
 class _SilentBar:
     """Stand-in for a rich progress bar when ``progress=False`` (rich is not imported)."""
 
@@ -250,29 +300,29 @@ def _refine_deformed_cage(
     cage_dst: Tensor,
     faces: Tensor,
     gen: torch.Generator,
-    history: list[dict[str, float]],
+    log: _LossLog,
 ) -> Tensor:
     """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame)."""
     device = pool.device
     phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
     verts = torch.nn.Parameter(cage_dst.clone())
     optim = torch.optim.Adam([verts], lr=cfg.refine_lr)
+    batches_s, batches_t = _draw_batches(
+        cfg.refine_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
+    )
     for step in range(cfg.refine_steps):
         frac = step / max(1, cfg.refine_steps)
         for g in optim.param_groups:  # the first stage's schedule
             g["lr"] = cfg.refine_lr * cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
-        bi = _subset(pool.shape[0], cfg.batch_size, gen, device)
-        ti = _subset(tgt.shape[0], cfg.batch_size, gen, device)
+        bi, ti = batches_s[step], batches_t[step]
         ns = None if pool_normals is None else pool_normals[bi]
         terms = _loss_terms(cfg, pool[bi], tgt[ti], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns)
         total = torch.stack([v.to(torch.float64) for v in terms.values()]).sum()
         optim.zero_grad(set_to_none=True)
         total.backward()
         optim.step()
-        record = {k: float(v.detach()) for k, v in terms.items()}
-        record["total"] = float(total.detach())
-        record["stage"] = 2.0
-        history.append(record)
+        log.add(terms, total)
+    log.flush()
     return verts.detach()
 
 
@@ -359,8 +409,12 @@ def learn_cages(
 
     history: list[dict[str, float]] = []
     t1 = time.perf_counter()
+    batches_s, batches_t = _draw_batches(
+        cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
+    )
     with _progress_bar(progress) as bar:
-        task = bar.add_task("cage", total=cfg.num_steps, terms="")
+        task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
+        log = _LossLog(history, bar, task)
         for step in range(cfg.num_steps):
             frac = step / max(1, cfg.num_steps)
             decay = cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
@@ -368,8 +422,7 @@ def learn_cages(
             for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
                 g["lr"] = lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0)
 
-            bi = _subset(pool.shape[0], cfg.batch_size, gen, device)
-            ti = _subset(tgt.shape[0], cfg.batch_size, gen, device)
+            bi, ti = batches_s[step], batches_t[step]
             xs, xt = pool[bi], tgt[ti]
             ns = None if pool_normals is None else pool_normals[bi]
             cage_src, cage_dst = net(enc_src, enc_tgt)
@@ -387,18 +440,17 @@ def learn_cages(
                 torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
             optim.step()
 
-            record = {k: float(v.detach()) for k, v in terms.items()}
-            record["total"] = float(total.detach())
-            history.append(record)
-            if progress:
-                text = " ".join(f"{k} {v:.3g}" for k, v in record.items())
-                bar.update(task, completed=step + 1, terms=text)
-    with torch.no_grad():
-        cage_src, cage_dst = net(enc_src, enc_tgt)
-        cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
-    t_network = time.perf_counter() - t1
-    if cfg.refine_steps > 0:
-        cage_dst = _refine_deformed_cage(cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, history)
+            log.add(terms, total)
+        log.flush()
+        with torch.no_grad():
+            cage_src, cage_dst = net(enc_src, enc_tgt)
+            cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
+        t_network = time.perf_counter() - t1
+        if cfg.refine_steps > 0:
+            refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
+            cage_dst = _refine_deformed_cage(
+                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log
+            )
     t_learn = time.perf_counter() - t1
 
     t2 = time.perf_counter()

@@ -57,7 +57,9 @@ def mvc_positivity_loss(phi: Tensor) -> Tensor:
     return torch.relu(-phi).square().mean()
 
 
-def enclosure_loss(points: Tensor, verts: Tensor, faces: Tensor, center: Tensor, margin: float = 0.02) -> Tensor:
+def enclosure_loss(
+    points: Tensor, verts: Tensor, faces: Tensor, center: Tensor, margin: float = 0.02
+) -> Tensor:
     """Keeps samples inside the source cage: mean ``relu(gauge - 1 / (1 + margin))^2``.
 
     The gauge is the radial one of :func:`cagegs_ns.cage.template.radial_gauge` (< 1 inside a cage

@@ -100,7 +100,9 @@ def render_report(
         refine = [i for i, rec in enumerate(learned.losses) if rec.get("stage") == 2.0]
         if refine:  # the second stage: deformed-cage vertices optimised directly
             ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
-            ax.text(refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7)
+            ax.text(
+                refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7
+            )
         for k in keys:
             vals = np.array([rec.get(k, np.nan) for rec in learned.losses], dtype=np.float64)
             style = dict(color="k", lw=1.6, ls="--") if k == "total" else dict(lw=1.0)

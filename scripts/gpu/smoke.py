@@ -3,7 +3,6 @@
 import time
 
 import torch
-
 from gsplat import rasterization
 
 dev = torch.device("cuda")
@@ -17,7 +16,7 @@ colors = torch.rand(n, 3, device=dev, generator=g)
 viewmat = torch.eye(4, device=dev)[None]
 viewmat[0, 2, 3] = 3.0
 K = torch.tensor([[[300.0, 0, 200], [0, 300.0, 200], [0, 0, 1]]], device=dev)
-for i in range(3):
+for _ in range(3):
     torch.cuda.synchronize()
     t = time.perf_counter()
     img, alpha, _ = rasterization(means, quats, scales, opac, colors, viewmat, K, 400, 400)
