@@ -41,6 +41,11 @@ from cagegs_ns.types import Cage, Splats
 FAST_CUDA_CHUNK = 1 << 20
 """Gaussians per chunk of :func:`apply_deformation_fast` on CUDA (~1 KB of float32 temporaries each)."""
 
+REFERENCE_CUDA_CHUNK = 1 << 18
+"""Gaussians per chunk of the float64 :func:`apply_deformation` on CUDA (~10 KB of temporaries each,
+so ~2.6 GB): the CPU's cache-sized ``gaussian_chunk`` would split 1M Gaussians into 31 chunks of
+small kernels on a GPU."""
+
 _CHOICES = {
     "jacobian": ("exact", "sampled"),
     "covariance": ("jacobian", "keep"),
@@ -75,8 +80,9 @@ class DeformSettings:
     chunk_elements: int | None = None
     """Point-face pairs per MVC chunk (None: a device-dependent default)."""
     gaussian_chunk: int = 32_768
-    """Gaussians per chunk of the float64 covariance/SH update (its temporaries take about 10 KB
-    per Gaussian, mostly the SH rotation's)."""
+    """Gaussians per chunk of the covariance/SH update on CPU (its float64 temporaries take about
+    10 KB per Gaussian, mostly the SH rotation's); on CUDA the chunks are
+    :data:`REFERENCE_CUDA_CHUNK` (float64) and :data:`FAST_CUDA_CHUNK` (fast path)."""
     seed: int = 0
     """Seed of the 'sampled' scheme's sample choice."""
     mode: Literal["cage", "bbox"] = "cage"
@@ -334,10 +340,12 @@ def apply_deformation(
     quats_out = torch.empty_like(splats.quats)
     scales_out = torch.empty_like(splats.scales)
     rest_out = torch.empty_like(splats.features_rest)
-    det_nonpositive = 0
-    nonfinite_out = 0
-    for start in range(0, n, settings.gaussian_chunk):
-        sl = slice(start, min(n, start + settings.gaussian_chunk))
+    # Counts stay on the device until the end: no host synchronisation per chunk.
+    det_nonpositive = torch.zeros((), dtype=torch.int64, device=device)
+    nonfinite_out = torch.zeros((), dtype=torch.int64, device=device)
+    chunk = REFERENCE_CUDA_CHUNK if device.type == "cuda" else settings.gaussian_chunk
+    for start in range(0, n, chunk):
+        sl = slice(start, min(n, start + chunk))
         good = good_all[sl]
         mu = splats.means[sl].to(f64)
         mu_d = field.deformed_means[sl].to(device=device, dtype=f64)
@@ -345,7 +353,7 @@ def apply_deformation(
             eye.expand_as(field.jacobian[sl]), field.jacobian[sl].to(device=device, dtype=f64), lam
         )
         means = torch.lerp(mu, mu_d, lam)
-        det_nonpositive += int((good & (det3(jac) <= 0)).sum())
+        det_nonpositive += (good & (det3(jac) <= 0)).sum()
         quats, scales = splats.quats[sl].to(f64), splats.scales[sl].to(f64)
         if settings.covariance == "jacobian":
             quats, scales = update_covariance(quats, scales, jac, settings.min_scale)
@@ -358,7 +366,7 @@ def apply_deformation(
         for new, src, dest in zip(outs, srcs, dests, strict=True):
             shape = (-1,) + (1,) * (src.dim() - 1)
             value = torch.where(good.view(shape), new.to(src.dtype), src)
-            nonfinite_out += int((good & ~torch.isfinite(value.flatten(1)).all(-1)).sum())
+            nonfinite_out += (good & ~torch.isfinite(value.flatten(1)).all(-1)).sum()
             dest[sl] = value
     out = Splats(
         means=means_out,
@@ -371,9 +379,9 @@ def apply_deformation(
     num_outside = field.num_outside
     stats = {
         "lambda": lam,
-        "det_nonpositive": det_nonpositive,
+        "det_nonpositive": int(det_nonpositive),
         "nonfinite_inputs": int((~good_all).sum()),
-        "nonfinite_outputs": nonfinite_out,
+        "nonfinite_outputs": int(nonfinite_out),
         "num_outside": num_outside,
         "fraction_outside": num_outside / n if n else 0.0,
     }
