@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import re
 import resource
 import subprocess
 import sys
@@ -32,31 +30,10 @@ import time
 from pathlib import Path
 
 import torch
-from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _machine import machine_info, machine_slug  # noqa: E402  (benchmarks/ is on sys.path)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _machine(device: str) -> dict:
-    info = {
-        "cpu_model": cpu_model(),
-        "cpu_cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "load_average_1_5_15min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
-    if device == "cuda" and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-        info["cuda"] = torch.version.cuda
-    return info
-
-
-def _device_name(device: str) -> str:
-    name = torch.cuda.get_device_name(0) if device == "cuda" else f"cpu-{cpu_model()}"
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
 def _problem(n: int, device: torch.device, seed: int = 0):
@@ -186,12 +163,12 @@ def main() -> None:
             print(_table(rows[-1:], args.device).split("\n", 1)[1], flush=True)
     print(_table(rows, args.device))
     result = {
-        "machine": _machine(args.device),
+        "machine": machine_info(args.device),
         "cage": {"verts": 42, "faces": 80},
         "sh_degree": 3,
         "runs": rows,
     }
-    out = args.out or RESULTS / f"deform_{_device_name(args.device)}.json"
+    out = args.out or RESULTS / f"deform_{machine_slug(args.device)}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from dataclasses import asdict
@@ -26,7 +25,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from bench_pairs import machine_info, machine_slug  # noqa: E402
+from _machine import load_average, machine_info, machine_slug  # noqa: E402
 from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
 
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
@@ -53,7 +52,7 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
-    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    load_start = load_average()
     device = torch.device(args.device)
     machine = args.machine or machine_slug(device)
     times: dict[str, float] = {}
@@ -100,7 +99,7 @@ def main() -> None:
         "machine": machine,
         **machine_info(device),
         "load_average_1_5_15min": load_start,
-        "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_at_end": load_average(),
         "num_gaussians": args.num,
         "source": SOURCE,
         "target": TARGET,

@@ -22,16 +22,13 @@ from __future__ import annotations
 import argparse
 import ast
 import json
-import os
-import platform
-import re
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _machine import load_average, machine_info, machine_slug  # noqa: E402  (benchmarks/ is on sys.path)
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -45,26 +42,6 @@ from cagegs_ns.ops.mvc import mean_value_coordinates_chunked  # noqa: E402
 from cagegs_ns.targets import apply_frame, load_target, sample_source_points, search_yaw  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
-
-
-def machine_info(device: torch.device) -> dict:
-    info = {
-        "cpu_model": cpu_model(),
-        "cpu_cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "load_average_1_5_15min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-    return info
-
-
-def machine_slug(device: torch.device) -> str:
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu-{cpu_model()}"
-    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
 def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
@@ -130,7 +107,7 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
-    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    load_start = load_average()
     device = torch.device(args.device)
     machine = args.machine or machine_slug(device)
     cfg = CageLearnConfig(device=args.device)
@@ -163,7 +140,7 @@ def main() -> None:
         "machine": machine,
         **machine_info(device),
         "load_average_1_5_15min": load_start,
-        "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_at_end": load_average(),
         "device": args.device,
         "config": asdict(cfg),
         "protocol": "pairs.json: sampling seeds 0/1, up/yaw, bbox-diagonal normalisation, squared-L2 Chamfer (sum of means)",
