@@ -1,11 +1,8 @@
 """Cage learning on every dev pair of ``pairs.json``, scored with that file's protocol.
 
-For each pair: the source mesh becomes a Splats model (``tests/helpers_mesh.mesh_to_splats``, 60k
-flat Gaussians; the donut pair reads its real 3DGS file), ``sample_source_points`` draws 30k
-opacity-weighted samples, the target gets 30k surface samples (seed 7), and ``learn_cages`` runs
-with default settings. The learned cage pair then deforms the protocol's own source samples
-(trimesh seed 0 / Gaussian means with sigmoid(opacity) > 0.3, numpy seed 0), which are compared
-with the protocol's target samples (seed 1) after up/yaw and bbox-diagonal normalisation.
+Each pair goes through ``tests/helpers_pairs.learn_protocol_pair`` (the same code the dev-pair tests
+run): the source as a Splats model, 30k source and target samples, ``learn_cages``, then the
+protocol's own samples (seeds 0 / 1), frames and bbox-diagonal normalisation for the score.
 
 Run: ``python benchmarks/bench_pairs.py [--machine NAME] [--pairs 0,3] [--threads 2] [--device cpu]``.
 Writes ``benchmarks/results/pairs_<machine>.json`` and ``.md``.
@@ -23,7 +20,6 @@ import argparse
 import ast
 import json
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -34,57 +30,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
+from helpers_pairs import learn_protocol_pair  # noqa: E402
 
-from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
-from cagegs_ns.eval.metrics import protocol_chamfer  # noqa: E402
-from cagegs_ns.ops.mvc import mean_value_coordinates_chunked  # noqa: E402
-from cagegs_ns.targets import apply_frame, load_target, sample_source_points, search_yaw  # noqa: E402
+from cagegs_ns.cage.learn import CageLearnConfig  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
-
-
-def run_pair(pair: dict, cfg: CageLearnConfig, device: torch.device) -> dict:
-    t0 = time.perf_counter()
-    if pair["source"].endswith(".ply"):
-        from cagegs_ns.io.ply import read_gaussian_ply
-
-        splats = read_gaussian_ply(DATA / pair["source"])
-    else:
-        splats = mesh_to_splats(*load_mesh(DATA / pair["source"]), num=60000, seed=123)
-    learn_src = sample_source_points(splats, 30000, seed=0).numpy()
-    learn_src = torch.from_numpy(apply_frame(learn_src, None, up=pair["source_up"])[0])
-    yaw = pair["target_yaw_deg"]
-    if yaw == "auto":
-        eval_src0 = load_target(DATA / pair["source"], num_samples=8000, seed=0, up=pair["source_up"]).points
-        eval_tgt0 = load_target(DATA / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
-        yaw = search_yaw(eval_src0, eval_tgt0)[0]
-    frame = dict(up=pair["target_up"], yaw_deg=yaw)
-    learn_tgt = load_target(DATA / pair["target"], num_samples=30000, seed=7, **frame).points
-    t_load = time.perf_counter() - t0
-
-    result = learn_cages(learn_src.to(device), learn_tgt.to(device), cfg, progress=False)
-
-    eval_src = load_target(DATA / pair["source"], num_samples=20000, seed=0, up=pair["source_up"]).points.to(
-        device
-    )
-    eval_tgt = load_target(DATA / pair["target"], num_samples=20000, seed=1, **frame).points.to(device)
-    phi, wsum = mean_value_coordinates_chunked(eval_src, result.cage_src.verts, result.cage_src.faces)
-    deformed = phi @ result.cage_dst.verts
-    cd_before = protocol_chamfer(eval_src, eval_tgt)
-    return {
-        "pair": f"{pair['category']}: {Path(pair['source']).stem} -> {Path(pair['target']).stem}",
-        "target_yaw_deg": yaw,
-        "cd_identity_baseline": pair.get("cd_identity_baseline", round(cd_before, 5)),
-        "cd_before": cd_before,
-        "cd_after": protocol_chamfer(deformed, eval_tgt),
-        "seconds_learn": result.timings["total"],
-        "seconds_load": t_load,
-        "ms_per_step": 1000 * result.timings["per_step"],
-        "outside_fraction": float((wsum <= 0).double().mean()),
-        "cd_normalised_before": result.chamfer_before,
-        "cd_normalised_after": result.chamfer_after,
-    }
 
 
 def main() -> None:
@@ -125,7 +75,7 @@ def main() -> None:
 
     rows = []
     for i in indices:
-        row = {"index": i, **run_pair(pairs[i], cfg, device)}
+        row = {"index": i, **learn_protocol_pair(pairs[i], DATA, cfg, device)[0]}
         row["ratio"] = row["cd_after"] / row["cd_identity_baseline"]
         rows.append(row)
         print(

@@ -452,31 +452,12 @@ def _pairs() -> list[dict]:
 def test_dev_pair_beats_the_identity_baseline(index):
     if not (SHARED / "pairs.json").is_file():
         pytest.skip("shared data not available")
-    from helpers_mesh import load_mesh, mesh_to_splats
-
-    from cagegs_ns.eval.metrics import protocol_chamfer
-    from cagegs_ns.targets import apply_frame, load_target, sample_source_points
+    from helpers_pairs import learn_protocol_pair
 
     pair = _pairs()[index]
-    if pair["source"].endswith(".ply"):
-        from cagegs_ns.io.ply import read_gaussian_ply
-
-        splats = read_gaussian_ply(SHARED / pair["source"])
-    else:
-        splats = mesh_to_splats(*load_mesh(SHARED / pair["source"]), num=60000, seed=123)
-    learn_src = sample_source_points(splats, 30000, seed=0).numpy()
-    learn_src = torch.from_numpy(apply_frame(learn_src, None, up=pair["source_up"])[0])
-    frame = dict(up=pair["target_up"], yaw_deg=pair["target_yaw_deg"])
-    learn_tgt = load_target(SHARED / pair["target"], num_samples=30000, seed=7, **frame).points
-
-    r = learn_cages(learn_src, learn_tgt, CageLearnConfig(), progress=False)
-
     # pairs.json protocol: its own samples (seed 0 / 1), frames, diagonal normalisation.
-    eval_src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"]).points
-    eval_tgt = load_target(SHARED / pair["target"], num_samples=20000, seed=1, **frame).points
-    phi, _ = mean_value_coordinates_chunked(eval_src, r.cage_src.verts, r.cage_src.faces)
-    before = protocol_chamfer(eval_src, eval_tgt)
-    after = protocol_chamfer(phi @ r.cage_dst.verts, eval_tgt)
+    row, r = learn_protocol_pair(pair, SHARED, CageLearnConfig(), torch.device("cpu"))
+    before, after = row["cd_before"], row["cd_after"]
     print(
         f"pair {index} ({pair['category']}): baseline {pair['cd_identity_baseline']:.5f} ours before {before:.5f} "
         f"after {after:.5f} ({after / pair['cd_identity_baseline']:.2f}x) in {r.timings['total']:.1f}s"
