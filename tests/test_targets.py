@@ -240,11 +240,8 @@ def test_normals_follow_a_non_uniform_transform():
     assert np.linalg.norm(tangent) > 0
 
 
-@pytest.mark.skipif(not (SHARED / "pairs.json").is_file(), reason="shared data not available")
-def test_mesh_targets_reproduce_the_protocol_baseline():
-    """pairs.json's identity baseline for a pair with a z-up target and a yaw, from load_target."""
-    pairs = json.loads((SHARED / "pairs.json").read_text())["pairs"]
-    pair = next(p for p in pairs if p["target_up"] == "z")
+def _protocol_identity_chamfer(pair: dict) -> tuple[TargetShape, float]:
+    """The source's protocol samples (seed 0) and their Chamfer distance to the target's (seed 1)."""
     src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"])
     tgt = load_target(
         SHARED / pair["target"],
@@ -256,7 +253,16 @@ def test_mesh_targets_reproduce_the_protocol_baseline():
     cd = chamfer_distance(
         normalise_points(src.points, "diagonal")[0], normalise_points(tgt.points, "diagonal")[0]
     )
-    assert round(float(cd), 5) == pair["cd_identity_baseline"]
+    return src, float(cd)
+
+
+@pytest.mark.skipif(not (SHARED / "pairs.json").is_file(), reason="shared data not available")
+def test_mesh_targets_reproduce_the_protocol_baseline():
+    """pairs.json's identity baseline for a pair with a z-up target and a yaw, from load_target."""
+    pairs = json.loads((SHARED / "pairs.json").read_text())["pairs"]
+    pair = next(p for p in pairs if p["target_up"] == "z")
+    _, cd = _protocol_identity_chamfer(pair)
+    assert round(cd, 5) == pair["cd_identity_baseline"]
 
 
 @pytest.mark.skipif(
@@ -265,19 +271,9 @@ def test_mesh_targets_reproduce_the_protocol_baseline():
 def test_gaussian_source_reproduces_the_protocol_baseline():
     pairs = json.loads((SHARED / "pairs.json").read_text())["pairs"]
     pair = next(p for p in pairs if p["source"].endswith(".ply"))
-    src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"])
+    src, cd = _protocol_identity_chamfer(pair)
     assert src.kind == "gaussians"
-    tgt = load_target(
-        SHARED / pair["target"],
-        num_samples=20000,
-        seed=1,
-        up=pair["target_up"],
-        yaw_deg=pair["target_yaw_deg"],
-    )
-    cd = chamfer_distance(
-        normalise_points(src.points, "diagonal")[0], normalise_points(tgt.points, "diagonal")[0]
-    )
-    assert round(float(cd), 5) == pair["cd_identity_baseline"]
+    assert round(cd, 5) == pair["cd_identity_baseline"]
 
 
 # --------------------------------------------------------------------------------------------------
