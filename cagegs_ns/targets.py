@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -582,10 +582,8 @@ def search_yaw(
     return best, scores
 
 
-def rotate_target_about_up(target: "TargetShape", yaw_deg: float, up: str | None = "y") -> "TargetShape":
+def rotate_target_about_up(target: TargetShape, yaw_deg: float, up: str | None = "y") -> TargetShape:
     """``target`` turned by ``yaw_deg`` about the axis ``up`` through its bounding-box centre."""
-    from dataclasses import replace
-
     rot = torch.from_numpy(rotation_about_up(yaw_deg, up)).to(target.points.dtype)
     pts = target.points
     centre = 0.5 * (pts.amin(0) + pts.amax(0))
