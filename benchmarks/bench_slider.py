@@ -2,11 +2,14 @@
 
 Builds a `CageGSModel`, loads a synthetic cagegs state dict of N Gaussians (SH degree 3, a random
 near-identity Jacobian per Gaussian) through `load_state_dict` like a checkpoint, then times
-`set_interpolation(λ)` for alternating λ, for both precisions of the update ("float64" reference
-paths, "float32" fast paths). Median of several runs; CUDA timings are synchronised.
+`set_interpolation(λ)` for alternating λ, for each precision of the update: "float64" (reference
+paths), "float32" (fast paths; on CUDA replayed as a CUDA graph) and "float32-eager" (fast paths
+launched kernel by kernel, as before the graph). Median of several runs after one warm-up update
+(which captures the graph; its time is reported as `first_s`); CUDA timings are synchronised.
 
 Usage:
     python benchmarks/bench_slider.py [--sizes 100000 1000000] [--repeats 5] [--device cpu|cuda]
+        [--precisions float64 float32 float32-eager]
 
 Writes benchmarks/results/slider_<device>.json.
 """
@@ -26,6 +29,8 @@ import torch
 from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 RESULTS = Path(__file__).resolve().parent / "results"
+PRECISIONS = {"float64": ("float64", True), "float32": ("float32", True), "float32-eager": ("float32", False)}
+"""--precisions name -> (CageGSModelConfig.slider_precision, slider_cuda_graph)."""
 
 
 def _offline_torch_home() -> None:
@@ -94,11 +99,14 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_updates(model, device: torch.device, repeats: int) -> list[float]:
-    """Seconds of `repeats` slider updates (after one warm-up)."""
+def time_updates(model, device: torch.device, repeats: int) -> tuple[float, list[float]]:
+    """Seconds of the first (warm-up) update and of `repeats` slider updates after it."""
     lams = [0.25, 0.75]
+    _sync(device)
+    t0 = time.perf_counter()
     model.set_interpolation(0.5)
     _sync(device)
+    first = time.perf_counter() - t0
     times = []
     for i in range(repeats):
         _sync(device)
@@ -106,7 +114,7 @@ def time_updates(model, device: torch.device, repeats: int) -> list[float]:
         model.set_interpolation(lams[i % 2])
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return times
+    return first, times
 
 
 def main() -> None:
@@ -114,7 +122,9 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     parser.add_argument("--sh-degree", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--precisions", nargs="+", default=["float64", "float32"])
+    parser.add_argument(
+        "--precisions", nargs="+", default=["float64", "float32", "float32-eager"], choices=PRECISIONS
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
@@ -125,12 +135,14 @@ def main() -> None:
     for n in args.sizes:
         model = _model(n, args.sh_degree, device)
         for precision in args.precisions:
-            model.config.slider_precision = precision
-            times = time_updates(model, device, args.repeats)
+            model.config.slider_precision, model.config.slider_cuda_graph = PRECISIONS[precision]
+            first, times = time_updates(model, device, args.repeats)
             case = {
                 "N": n,
                 "sh_degree": args.sh_degree,
                 "precision": precision,
+                "cuda_graph": model._slider_graph is not None,
+                "first_s": first,
                 "median_s": statistics.median(times),
                 "min_s": min(times),
                 "times_s": times,

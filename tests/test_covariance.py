@@ -102,28 +102,31 @@ def test_zero_quaternion_is_identity():
 # ----------------------------------------------------------------------------- reference path
 
 
-def test_update_covariance_equals_j_sigma_jt(device):
+@pytest.mark.parametrize("method", ["torch", "jacobi"])
+def test_update_covariance_equals_j_sigma_jt(device, method):
     quats, log_scales, jac = _gaussians(400, seed=2, device=device)
-    q2, s2 = update_covariance(quats, log_scales, jac)
+    q2, s2 = update_covariance(quats, log_scales, jac, method=method)
     ref = jac @ _cov(quats, log_scales) @ jac.transpose(1, 2)
     assert _rel(_cov(q2, s2), ref).max() < 1e-10
     assert (q2.norm(dim=1) - 1).abs().max() < 1e-14 and (q2[:, 0] >= 0).all()
     assert (s2[:, :-1] >= s2[:, 1:]).all()  # descending
 
 
-def test_affine_map_maps_every_covariance():
+@pytest.mark.parametrize("method", ["torch", "jacobi"])
+def test_affine_map_maps_every_covariance(method):
     quats, log_scales, _ = _gaussians(300, seed=3)
     a = torch.tensor([[1.2, 0.3, -0.1], [0.0, 0.7, 0.4], [0.2, -0.5, 1.5]], dtype=F64)
-    q2, s2 = update_covariance(quats, log_scales, a.expand(300, 3, 3))
+    q2, s2 = update_covariance(quats, log_scales, a.expand(300, 3, 3), method=method)
     assert _rel(_cov(q2, s2), a @ _cov(quats, log_scales) @ a.T).max() < 1e-10
 
 
-def test_reflection_gives_rotation_and_psd_covariance():
+@pytest.mark.parametrize("method", ["torch", "jacobi"])
+def test_reflection_gives_rotation_and_psd_covariance(method):
     quats, log_scales, _ = _gaussians(100, seed=4)
     mirror = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=F64)) @ torch.diag(
         torch.tensor([1.0, 2.0, 0.5], dtype=F64)
     )
-    q2, s2 = update_covariance(quats, log_scales, mirror.expand(100, 3, 3))
+    q2, s2 = update_covariance(quats, log_scales, mirror.expand(100, 3, 3), method=method)
     r2 = quat_to_rotmat(q2)
     assert (det3(r2) - 1).abs().max() < 1e-13
     cov = _cov(q2, s2)
@@ -131,18 +134,42 @@ def test_reflection_gives_rotation_and_psd_covariance():
     assert (torch.linalg.eigvalsh(cov) > -1e-15).all()
 
 
-def test_polar_rotation():
+@pytest.mark.parametrize("method", ["torch", "jacobi"])
+def test_polar_rotation(method):
     g = torch.Generator().manual_seed(5)
     rot = quat_to_rotmat(torch.randn(50, 4, generator=g, dtype=F64))
     a = torch.randn(50, 3, 3, generator=g, dtype=F64)
     spd = a @ a.transpose(1, 2) + 0.1 * torch.eye(3, dtype=F64)
-    assert (polar_rotation(rot @ spd) - rot).abs().max() < 1e-12
-    flipped = polar_rotation(rot @ spd @ torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64)))
+    assert (polar_rotation(rot @ spd, method) - rot).abs().max() < 1e-12
+    flipped = polar_rotation(rot @ spd @ torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=F64)), method)
     assert (det3(flipped) - 1).abs().max() < 1e-13
     assert (flipped @ flipped.transpose(1, 2) - torch.eye(3, dtype=F64)).abs().max() < 1e-13
     assert torch.equal(
-        polar_rotation(torch.full((1, 3, 3), float("nan"), dtype=F64))[0], torch.eye(3, dtype=F64)
+        polar_rotation(torch.full((1, 3, 3), float("nan"), dtype=F64), method)[0], torch.eye(3, dtype=F64)
     )
+    assert polar_rotation(spd[0], method).shape == (3, 3)  # a single matrix too
+
+
+def test_jacobi_reference_agrees_with_torch_svd():
+    """The float64 Jacobi SVD (the reference path's SVD on CUDA) against torch.linalg.svd, on
+    random, strongly graded (1e3 : 1 : 1e-3) and very thin (1e-6 relative) Gaussians."""
+    g = torch.Generator().manual_seed(21)
+    n = 3000
+    quats = torch.randn(n, 4, generator=g, dtype=F64)
+    log_scales = torch.randn(n, 3, generator=g, dtype=F64) * 2 - 3
+    log_scales[:300, 2] -= 14.0
+    jac = torch.eye(3, dtype=F64) + 0.5 * torch.randn(n, 3, 3, generator=g, dtype=F64)
+    jac[300:600] *= torch.tensor([1e3, 1.0, 1e-3], dtype=F64)
+    q_t, s_t = update_covariance(quats, log_scales, jac, method="torch")
+    q_j, s_j = update_covariance(quats, log_scales, jac, method="jacobi")
+    assert _rel(_cov(q_j, s_j), _cov(q_t, s_t)).max() < 1e-13
+    # Log scales (relative scale errors): the thin, graded and nearly singular cases sit at the
+    # conditioning limit of M = J R S in float64, ~1e-9 for both SVDs (checked with mpmath).
+    assert (s_j - s_t).abs().median() < 1e-14
+    assert (s_j - s_t).abs().max() < 1e-8
+    assert (polar_rotation(jac, "jacobi") - polar_rotation(jac, "torch")).abs().max() < 1e-12
+    with pytest.raises(ValueError, match="method"):
+        update_covariance(quats, log_scales, jac, method="lapack")
 
 
 def test_tiny_and_zero_scales_are_floored():

@@ -12,6 +12,8 @@ from cagegs_ns.ops.covariance import polar_rotation, quat_to_rotmat
 from cagegs_ns.ops.deform import (
     DeformField,
     DeformSettings,
+    FastDeformGraph,
+    _fast_core,
     apply_deformation,
     apply_deformation_fast,
     compute_deformation,
@@ -262,6 +264,58 @@ def test_fast_path_matches_reference(device, degree):
         assert sh_err.numel() == 0 or sh_err.max() < 1e-5 * (1 + ref.features_rest.abs().max())
         fast64 = apply_deformation_fast(splats, field.deformed_means, field.jacobian, lam)
         assert _rel(_cov(fast64), _cov(ref)) < 1e-9
+
+
+def test_fast_core_takes_lambda_as_a_tensor():
+    """The sync-free core that the CUDA graph captures gives the same Gaussians for a 0-d tensor λ
+    as apply_deformation_fast for the float, with and without a mask of non-finite Gaussians."""
+    cage, dst = _ico_cage(), _bent(_ico_cage())
+    splats = _splats(200, seed=12, degree=3).to(torch.float32)
+    field = compute_deformation(splats.means.double(), cage, dst)
+    dm, jac = field.deformed_means.float(), field.jacobian.float()
+    for lam in (0.35, 1.0, -0.4):
+        want = apply_deformation_fast(splats, dm, jac, lam)
+        got = _fast_core(splats, dm, jac, torch.tensor(lam), DeformSettings(), None)
+        for name, value in want.as_dict().items():
+            assert torch.allclose(getattr(got, name), value, rtol=0, atol=1e-6), (lam, name)
+    means = splats.means.clone()
+    means[3] = float("nan")
+    broken = Splats(
+        means, splats.quats, splats.scales, splats.opacities, splats.features_dc, splats.features_rest
+    )
+    want = apply_deformation_fast(broken, dm, jac, 0.5)
+    good = torch.isfinite(means).all(-1)
+    got = _fast_core(broken, dm, jac, torch.tensor(0.5), DeformSettings(), good)
+    assert torch.equal(torch.nan_to_num(got.means, nan=7.0), torch.nan_to_num(want.means, nan=7.0))
+    assert torch.equal(got.quats[3], splats.quats[3]) and torch.equal(
+        got.features_rest[3], splats.features_rest[3]
+    )
+
+
+def test_fast_deform_graph_needs_cuda():
+    splats = _splats(10, seed=13).to(torch.float32)
+    with pytest.raises(ValueError, match="CUDA"):
+        FastDeformGraph(splats, splats.means, torch.eye(3).expand(10, 3, 3).contiguous())
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_fast_deform_graph_matches_eager_update():
+    dev = torch.device("cuda")
+    cage, dst = _ico_cage(), _bent(_ico_cage())
+    splats = _splats(5000, seed=14, degree=3).to(torch.float32)
+    field = compute_deformation(splats.means.double(), cage, dst)
+    splats = splats.to(dev)
+    dm, jac = field.deformed_means.float().to(dev), field.jacobian.float().to(dev)
+    graph = FastDeformGraph(splats, dm, jac)
+    assert graph.matches(splats, dm, jac) and not graph.matches(splats, dm.clone(), jac)
+    for lam in (0.2, 1.0, 1.3):
+        want = apply_deformation_fast(splats, dm, jac, lam)
+        got = graph(lam)
+        for name, value in want.as_dict().items():
+            assert torch.allclose(getattr(got, name), value, rtol=0, atol=1e-6), (lam, name)
+    with pytest.raises(ValueError, match="NaN"):
+        graph(float("nan"))
 
 
 def test_float32_splats_keep_dtype():

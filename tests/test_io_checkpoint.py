@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import os
 
 import numpy as np
 import pytest
@@ -249,3 +250,26 @@ def test_sh0_colours_are_converted_both_ways(tmp_path):
     torch.testing.assert_close(torch.sigmoid(raw.double()), rgb, atol=1e-6, rtol=0)
     _, back, _ = load_splatfacto_checkpoint(path)
     torch.testing.assert_close(back.features_dc, s.features_dc, atol=1e-5, rtol=0)
+
+
+def test_eval_setup_any_run_reads_stock_runs(example_run, monkeypatch):
+    """nerfstudio's eval_setup (torch.load without weights_only) refuses a stock splatfacto run's
+    numpy scalars on torch >= 2.6; eval_setup_any_run reads it and restores the environment."""
+    pytest.importorskip("nerfstudio")
+    import pickle
+
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from cagegs_ns.io.checkpoint import eval_setup_any_run, stock_checkpoints_loadable
+
+    monkeypatch.delenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", raising=False)
+    monkeypatch.delenv("TORCH_FORCE_WEIGHTS_ONLY_LOAD", raising=False)
+    with pytest.raises(pickle.UnpicklingError, match="numpy"):
+        eval_setup(example_run, test_mode="inference")
+    _, pipeline, ckpt_path, _ = eval_setup_any_run(example_run)
+    assert pipeline.model.num_points == 2000 and ckpt_path.is_file()
+    assert "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD" not in os.environ
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "0")
+    with stock_checkpoints_loadable():
+        assert os.environ["TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"] == "1"
+    assert os.environ["TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"] == "0"

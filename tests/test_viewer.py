@@ -291,6 +291,35 @@ def test_slider_fast_float32_path(cage_run):
     for lam in (0.0, 1.0, 0.5):
         model.set_interpolation(lam)
         _assert_at_lambda(model, src, lam, cov_rtol=1e-5)
+    assert model._slider_graph is None  # CUDA graphs are for CUDA only
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_slider_replays_a_cuda_graph(cage_run):
+    """On CUDA the float32 λ update is captured once and replayed; same Gaussians as the eager
+    update, and a reload (new buffers) captures again."""
+    config_path, src, _, _ = cage_run
+    model = _load(config_path).model.to("cuda")
+    model.config.slider_precision = "float32"
+    eager = {}
+    model.config.slider_cuda_graph = False
+    for lam in (0.3, 1.2):
+        model.set_interpolation(lam)
+        eager[lam] = {k: v.detach().clone() for k, v in model.gauss_params.items()}
+    assert model._slider_graph is None
+    model.config.slider_cuda_graph = True
+    for lam in (0.3, 1.2, 0.3):
+        model.set_interpolation(lam)
+        for name, value in eager[lam].items():
+            assert torch.allclose(model.gauss_params[name], value, rtol=0, atol=1e-6), (lam, name)
+    first = model._slider_graph
+    assert first is not None
+    model.load_state_dict({k: v.clone() for k, v in model.state_dict().items()})
+    model.set_interpolation(0.3)
+    assert model._slider_graph is not None and model._slider_graph is not first
+    for name, value in eager[0.3].items():
+        assert torch.allclose(model.gauss_params[name], value, rtol=0, atol=1e-6), name
 
 
 @pytest.mark.parametrize("fast", [False, True])

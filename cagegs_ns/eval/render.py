@@ -52,7 +52,8 @@ def points_to_run_frame(points: np.ndarray, config_path: str | os.PathLike) -> n
 
 
 def load_pipeline(config_path: str | os.PathLike, background: str = "white") -> Any:
-    """A run's pipeline via nerfstudio's ``eval_setup`` (inference mode), on CUDA, in eval mode.
+    """A run's pipeline via nerfstudio's ``eval_setup`` (inference mode), on CUDA, in eval mode;
+    stock splatfacto runs too (their numpy scalars need ``weights_only=False``).
 
     Args:
         config_path: the run's config.yml.
@@ -61,9 +62,9 @@ def load_pipeline(config_path: str | os.PathLike, background: str = "white") -> 
     if background not in ("white", "black"):
         raise ValueError(f"background must be 'white' or 'black', got {background!r}")
     require_cuda()
-    from nerfstudio.utils.eval_utils import eval_setup
+    from cagegs_ns.io.checkpoint import eval_setup_any_run
 
-    _, pipeline, _, _ = eval_setup(Path(config_path), test_mode="inference")
+    _, pipeline, _, _ = eval_setup_any_run(config_path, test_mode="inference")
     pipeline.model.eval()
     if hasattr(pipeline.model.config, "background_color"):
         pipeline.model.config.background_color = background

@@ -16,13 +16,14 @@ has no SH rest coefficients.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
 import pickle
 import re
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -105,6 +106,40 @@ def _load(path: Path) -> Any:
         raise
     except (EOFError, RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable PyTorch checkpoint (truncated or corrupt?): {e}") from e
+
+
+@contextlib.contextmanager
+def stock_checkpoints_loadable() -> Iterator[None]:
+    """Within the block, ``torch.load`` calls that do not pass ``weights_only`` (nerfstudio's
+    ``eval_setup``) read stock splatfacto checkpoints, whose numpy scalars ``weights_only=True``
+    (torch >= 2.6) refuses: sets ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` and restores it after.
+
+    The same trust as :func:`load_splatfacto_checkpoint`, which reads a source run with
+    ``weights_only=False``: use it only for runs the user pointed us at. A user who forces
+    ``TORCH_FORCE_WEIGHTS_ONLY_LOAD`` keeps it (torch then reports the stock checkpoint itself).
+    """
+    key = "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"
+    if os.environ.get("TORCH_FORCE_WEIGHTS_ONLY_LOAD", "0").lower() in ("1", "y", "yes", "true"):
+        yield
+        return
+    old = os.environ.get(key)
+    os.environ[key] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+
+
+def eval_setup_any_run(config_path: str | os.PathLike, test_mode: str = "inference") -> Any:
+    """nerfstudio's ``eval_setup`` for our runs and stock splatfacto runs alike (see
+    :func:`stock_checkpoints_loadable`); returns its ``(config, pipeline, checkpoint_path, step)``."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    with stock_checkpoints_loadable():
+        return eval_setup(Path(config_path), test_mode=test_mode)
 
 
 def splats_from_pipeline_state(state: dict[str, Any], what: str = "checkpoint") -> Splats:

@@ -86,6 +86,9 @@ class CageGSModelConfig(SplatfactoModelConfig):
     """Maths of the λ update: "float64" = `apply_deformation` (float64 reference, torch SVD),
     "float32" = `apply_deformation_fast` (float32, Jacobi SVD), "auto" = float32 on CUDA, float64 on
     CPU."""
+    slider_cuda_graph: bool = True
+    """On CUDA with the float32 update, capture the λ update once as a CUDA graph and replay it on
+    every slider move (the eager update is launch-bound: ~2000 small kernels)."""
 
 
 class _CageViewerControl(ViewerControl):
@@ -116,6 +119,8 @@ class CageGSModel(SplatfactoModel):
         # the run "Write run at current λ" copies: set from the viewer (or by the caller)
         self.run_dir: Optional[Path] = None
         self._cage_nodes: Dict[str, Any] = {}
+        self._slider_graph: Any = None  # FastDeformGraph of the λ update (CUDA, float32 slider)
+        self._graph_failed = False
         lo, hi = self.config.slider_range
         self.lambda_slider = ViewerSlider(
             SLIDER_NAME,
@@ -188,6 +193,7 @@ class CageGSModel(SplatfactoModel):
             else:
                 self._buffers[name] = self._empty_cage_buffer(name)
                 state[name] = self._buffers[name]
+        self._slider_graph = None  # the captured graph read the old buffers
         result = super().load_state_dict(state, **kwargs)
         if self.cage_source_means.shape[0] > 0:
             self._check_cage_shapes()
@@ -241,18 +247,54 @@ class CageGSModel(SplatfactoModel):
         if not math.isfinite(lam):
             raise ValueError(f"interpolation must be finite, got {lam}")
         with torch.no_grad():
-            out = deform_at_lambda(
-                lam,
-                self.source_splats(),
-                self.cage_deformed_means,
-                self.cage_jacobian,
-                self._use_fast_path(),
-                rotate_sh=self.config.rotate_sh,
-            )
+            graph = self._slider_graph_for_update()
+            if graph is not None:
+                out = graph(lam)
+            else:
+                out = deform_at_lambda(
+                    lam,
+                    self.source_splats(),
+                    self.cage_deformed_means,
+                    self.cage_jacobian,
+                    self._use_fast_path(),
+                    rotate_sh=self.config.rotate_sh,
+                )
             for name in ("means", "quats", "scales", "features_rest"):
                 self.gauss_params[name].copy_(getattr(out, name))
         self._lambda = lam
         self._draw_cages()
+
+    def _slider_graph_for_update(self) -> Any:
+        """The CUDA graph of the fast λ update (`FastDeformGraph`), captured on first use and again
+        whenever the buffers or parameters it reads were replaced; None where it does not apply
+        (CPU, float64 slider, `slider_cuda_graph` off) or could not be captured (then the eager
+        update runs, with one warning)."""
+        if not (self.config.slider_cuda_graph and self._use_fast_path() and self.means.device.type == "cuda"):
+            return None
+        if self._graph_failed:
+            return None
+        from cagegs_ns.ops.deform import DeformSettings, FastDeformGraph
+
+        source = self.source_splats()
+        graph = self._slider_graph
+        if graph is None or not graph.matches(source, self.cage_deformed_means, self.cage_jacobian):
+            self._slider_graph = None
+            try:
+                graph = FastDeformGraph(
+                    source,
+                    self.cage_deformed_means,
+                    self.cage_jacobian,
+                    DeformSettings(rotate_sh=self.config.rotate_sh),
+                )
+            except Exception as err:  # noqa: BLE001 - any capture failure falls back to eager
+                self._graph_failed = True
+                CONSOLE.print(
+                    f"[yellow]λ slider: CUDA graph capture failed ({type(err).__name__}: {err}); "
+                    "updating eagerly[/yellow]"
+                )
+                return None
+            self._slider_graph = graph
+        return graph
 
     def _use_fast_path(self) -> bool:
         if self.config.slider_precision == "auto":

@@ -5,7 +5,9 @@ Conventions:
     Gaussian's covariance is ``R diag(exp(s))^2 R^T``.
 
 The reference path (:func:`update_covariance`, :func:`polar_rotation`) runs in float64 with
-``torch.linalg.svd``. The fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`)
+``torch.linalg.svd`` on the CPU and with the Jacobi SVD below, in float64, on CUDA (cuSOLVER's
+batched 3x3 SVD is slow there; in float64 the two agree to ~2e-14 in covariance and ~6e-14 in
+the polar rotation, and Jacobi keeps thin scales more accurately). The fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`)
 is a branch-free one-sided (Hestenes) Jacobi SVD with a fixed number of sweeps, meant for float32
 on GPU (the viewer's λ slider). One-sided Jacobi works on ``M = (J R) S`` itself, never on
 ``M^T M``, so it keeps the relative accuracy of small singular values of such column-scaled
@@ -14,11 +16,13 @@ thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T
 
 Measured on one H100 for 1M Gaussians: :func:`update_covariance_fast` 14 ms and
 :func:`polar_rotation_fast` 15 ms in float32 (``torch.linalg.svd`` alone takes 176 ms there);
-the float64 reference :func:`update_covariance` 379 ms. Against it the float32 fast path keeps
+the float64 reference :func:`update_covariance` with ``torch.linalg.svd`` 379 ms. Against it the float32 fast path keeps
 covariances to ~2e-6 relative and scales to ~2e-6 relative (CPU and GPU alike).
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -31,6 +35,16 @@ DEFAULT_JACOBI_SWEEPS = 5
 random and strongly graded inputs (measured), 5 leave a margin."""
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))
+
+SvdMethod = Literal["auto", "torch", "jacobi"]
+"""SVD of the float64 reference path: ``torch.linalg.svd``, the float64 Jacobi SVD, or "auto"
+(Jacobi on CUDA, torch elsewhere)."""
+
+
+def _use_jacobi(method: SvdMethod, device: torch.device) -> bool:
+    if method not in ("auto", "torch", "jacobi"):
+        raise ValueError(f"method must be 'auto', 'torch' or 'jacobi', got {method!r}")
+    return method == "jacobi" or (method == "auto" and device.type == "cuda")
 
 
 def _check_mat3(name: str, m: Tensor) -> None:
@@ -60,7 +74,8 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     """
     _check_quats(quats)
     norm = quats.norm(dim=-1, keepdim=True)
-    unit = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype, device=quats.device)
+    unit = torch.zeros(4, dtype=quats.dtype, device=quats.device)  # no host data: CUDA-graph safe
+    unit[0] = 1.0
     q = torch.where(norm > 0, quats / norm.clamp(min=torch.finfo(quats.dtype).tiny), unit)
     w, x, y, z = q.unbind(-1)
     rows = [
@@ -130,7 +145,11 @@ def _check_update_args(quats: Tensor, log_scales: Tensor, jac: Tensor) -> None:
 
 
 def update_covariance(
-    quats: Tensor, log_scales: Tensor, jac: Tensor, min_scale: float = DEFAULT_MIN_SCALE
+    quats: Tensor,
+    log_scales: Tensor,
+    jac: Tensor,
+    min_scale: float = DEFAULT_MIN_SCALE,
+    method: SvdMethod = "auto",
 ) -> tuple[Tensor, Tensor]:
     """Rotation and scales of the deformed covariance ``J Σ J^T`` (float64 reference path).
 
@@ -143,6 +162,8 @@ def update_covariance(
         log_scales: [N, 3] log scales.
         jac: [N, 3, 3] local linear maps (Jacobians of the deformation).
         min_scale: absolute floor on the new scales before the log (never -inf).
+        method: the SVD (see :data:`SvdMethod`); "jacobi" is :func:`update_covariance_fast` in
+            float64.
 
     Returns:
         quats: [N, 4] unit wxyz quaternions of R', canonical sign (w >= 0).
@@ -153,6 +174,10 @@ def update_covariance(
     _check_update_args(quats, log_scales, jac)
     _check_min_scale(min_scale)
     out_dtype = torch.promote_types(torch.promote_types(quats.dtype, log_scales.dtype), jac.dtype)
+    if _use_jacobi(method, jac.device):
+        f64 = torch.float64
+        new_q, new_s = update_covariance_fast(quats.to(f64), log_scales.to(f64), jac.to(f64), min_scale)
+        return new_q.to(out_dtype), new_s.to(out_dtype)
     q64 = quats.to(torch.float64)
     s64 = log_scales.to(torch.float64)
     rot = quat_to_rotmat(q64)
@@ -171,7 +196,7 @@ def update_covariance(
     return new_q.to(out_dtype), new_s.to(out_dtype)
 
 
-def polar_rotation(jac: Tensor) -> Tensor:
+def polar_rotation(jac: Tensor, method: SvdMethod = "auto") -> Tensor:
     """Rotation part of the polar decomposition of J (float64 reference path).
 
     ``J = U diag(σ) V^T`` gives ``R = U diag(1, 1, sign det(U V^T)) V^T``: the rotation closest to
@@ -179,11 +204,15 @@ def polar_rotation(jac: Tensor) -> Tensor:
 
     Args:
         jac: [..., 3, 3] matrices. Non-finite matrices give the identity.
+        method: the SVD (see :data:`SvdMethod`); "jacobi" is :func:`polar_rotation_fast` in float64.
 
     Returns:
         [..., 3, 3] rotations in J's dtype.
     """
     _check_mat3("J", jac)
+    if _use_jacobi(method, jac.device):
+        flat = jac.reshape(-1, 3, 3).to(torch.float64)
+        return polar_rotation_fast(flat).reshape(jac.shape).to(jac.dtype)
     m = jac.to(torch.float64)
     good = torch.isfinite(m).all(-1).all(-1)
     eye = torch.eye(3, dtype=torch.float64, device=m.device)

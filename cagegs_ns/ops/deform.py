@@ -11,7 +11,7 @@ Two stages (DESIGN.md §4-7):
    the polar rotation of J(λ); opacities and features_dc are unchanged.
 
 :func:`apply_deformation_fast` is the same second stage in the working dtype (float32 on GPU) for
-the viewer's λ slider; :func:`deform_splats` runs both stages with timings.
+the viewer's λ slider (:class:`FastDeformGraph` replays it as a CUDA graph); :func:`deform_splats` runs both stages with timings.
 """
 
 from __future__ import annotations
@@ -403,7 +403,8 @@ def apply_deformation_fast(
     12 sample directions. Accuracy in float32 (measured against the float64 path): relative scale
     error ~2e-6 (also for Gaussians 1e6 times thinner than wide), covariance ~2e-6 relative,
     rotations ~2e-6, SH coefficients ~1e-6; float64 inputs give ~1e-11. Speed (one H100, 1M
-    Gaussians, SH degree 3, float32): 49 ms (15 ms without the SH rotation).
+    Gaussians, SH degree 3, float32): 53 ms eagerly, most of it kernel launches; repeated updates
+    of the same Gaussians replay it as a CUDA graph with :class:`FastDeformGraph`.
 
     Args:
         splats: N source Gaussians (float32 or float64, any device).
@@ -419,6 +420,23 @@ def apply_deformation_fast(
     settings = settings or DeformSettings()
     lam = _check_lambda(lam)
     _check_field(splats, deformed_means, jacobian)
+    good = _finite_rows(splats)
+    return _fast_core(splats, deformed_means, jacobian, lam, settings, None if bool(good.all()) else good)
+
+
+def _fast_core(
+    splats: Splats,
+    deformed_means: Tensor,
+    jacobian: Tensor,
+    lam: float | Tensor,
+    settings: DeformSettings,
+    good: Tensor | None,
+) -> Splats:
+    """The maths of :func:`apply_deformation_fast`, free of host syncs (so a CUDA graph can hold it).
+
+    ``lam`` is a float or a 0-d tensor of ``splats.means``' dtype and device; ``good`` is the [N]
+    mask of finite Gaussians, or None when all are finite.
+    """
     n = splats.num
     dtype = splats.means.dtype
     device = splats.means.device
@@ -446,8 +464,7 @@ def apply_deformation_fast(
                 rest_out[sl] = rotate_sh(
                     splats.features_rest[sl], polar_rotation_fast(jac), NUM_DIRECTIONS_FAST
                 )
-    good = _finite_rows(splats)
-    if not bool(good.all()):
+    if good is not None:
         means_out = torch.where(good[:, None], means_out, splats.means)
         quats_out = torch.where(good[:, None], quats_out, splats.quats)
         scales_out = torch.where(good[:, None], scales_out, splats.scales)
@@ -460,6 +477,81 @@ def apply_deformation_fast(
         features_dc=splats.features_dc,
         features_rest=rest_out,
     )
+
+
+class FastDeformGraph:
+    """:func:`apply_deformation_fast` of fixed Gaussians at any λ, captured once as a CUDA graph.
+
+    The eager update launches about two thousand small kernels (two batched Jacobi SVDs and the SH
+    rotation), so for interactive λ the launches, not the arithmetic, set the time. This class
+    runs the update twice to warm up, captures it once with λ as a device scalar, and each call
+    then writes λ and replays the graph: the same kernels on the same memory, no Python between
+    them. The inputs must stay where they are (same storage, same values or updated in place);
+    :meth:`matches` tells a caller whether its tensors are still the captured ones.
+
+    Args:
+        splats: N source Gaussians on a CUDA device (the working dtype, e.g. float32).
+        deformed_means: [N, 3] μ' at λ = 1, same dtype and device.
+        jacobian: [N, 3, 3] J at λ = 1, same dtype and device.
+        settings: as for :func:`apply_deformation_fast`.
+
+    Raises:
+        ValueError: if the inputs are not on CUDA, or their shapes or dtypes disagree.
+    """
+
+    def __init__(
+        self,
+        splats: Splats,
+        deformed_means: Tensor,
+        jacobian: Tensor,
+        settings: DeformSettings | None = None,
+    ) -> None:
+        device = splats.means.device
+        if device.type != "cuda":
+            raise ValueError(f"FastDeformGraph needs CUDA tensors, got {device}")
+        _check_field(splats, deformed_means, jacobian)
+        dtype = splats.means.dtype
+        for name, t in (("deformed_means", deformed_means), ("jacobian", jacobian)):
+            if t.dtype != dtype or t.device != device:
+                raise ValueError(f"{name} must be {dtype} on {device}, got {t.dtype} on {t.device}")
+        self._inputs = (*splats.as_dict().values(), deformed_means, jacobian)
+        self._key = self._key_of(self._inputs)
+        settings = settings or DeformSettings()
+        good = _finite_rows(splats)
+        good = None if bool(good.all()) else good
+        self._lam = torch.zeros((), dtype=dtype, device=device)
+
+        def run() -> Splats:
+            return _fast_core(splats, deformed_means, jacobian, self._lam, settings, good)
+
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(2):  # fills the SH projector cache and the allocator before capture
+                run()
+        torch.cuda.current_stream(device).wait_stream(side)
+        self._graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self._graph, capture_error_mode="thread_local"):
+            self._out = run()
+
+    @staticmethod
+    def _key_of(tensors: tuple[Tensor, ...]) -> tuple[tuple[int, tuple[int, ...], torch.dtype], ...]:
+        return tuple((t.data_ptr(), tuple(t.shape), t.dtype) for t in tensors)
+
+    def matches(self, splats: Splats, deformed_means: Tensor, jacobian: Tensor) -> bool:
+        """Whether these are the captured tensors (same storage, shapes and dtypes)."""
+        return self._key == self._key_of((*splats.as_dict().values(), deformed_means, jacobian))
+
+    def __call__(self, lam: float) -> Splats:
+        """The Gaussians at ``lam``. The returned tensors are the graph's own outputs: the next
+        call overwrites them, so copy what must outlive it.
+
+        Raises:
+            ValueError: if ``lam`` is NaN or infinite.
+        """
+        self._lam.fill_(_check_lambda(lam))
+        self._graph.replay()
+        return self._out
 
 
 def deform_splats(

@@ -7,10 +7,13 @@
 # Order, chosen so the timings run on a quiet GPU:
 #   1. wheels + gsplat build or the carried prebuilt extension (e2e.sh); the procedural benchmarks
 #      (end to end 200k / 1M, slider; BENCH_DEFORM=1 and SCALE=N add stages and 10M) on a quiet GPU,
-#   2. e2e.sh (lego: train → deform → render grids) beside fidelity.sh (truck: train → deform → eval),
+#   2. e2e.sh (lego: train → deform → render grids) beside fidelity.sh (truck: train → deform → eval)
+#      and the CUDA-marked tests (pytest -m cuda),
 #   3. the benchmarks that need the trained lego (end to end on it, silhouette fit).
 # Knobs: ITERS (lego, 3000), FID_ITERS (3000), NO_FID (skip fidelity), QUICK (e2e: ours and
-# position-only only), BENCH_DEFORM, SCALE, POLL (540).
+# position-only only), SLIDER_ONLY (of the procedural benchmarks), E2E_SAMPLED ("" drops the paper's
+# J from the procedural end to end), NO_REAL (skip 3.), NO_PYTEST, BENCH_DEFORM,
+# SCALE, POLL (540).
 cd "$(dirname "$0")/../.."
 J=/tmp/gpu_out
 if [ ! -f /tmp/all.started ]; then
@@ -23,13 +26,14 @@ if [ ! -f /tmp/all.started ]; then
     BENCH_PART=procedural bash scripts/gpu/e2e.sh > $J/bench_proc.txt 2>&1
     SKIP_BENCH=1 ITERS=\${ITERS:-3000} bash scripts/gpu/e2e.sh > $J/e2e_run.txt 2>&1 &
     [ -z \"\$NO_FID\" ] && ITERS=\${FID_ITERS:-3000} bash scripts/gpu/fidelity.sh > $J/fid_run.txt 2>&1 &
+    [ -z \"\$NO_PYTEST\" ] && python3 -m pytest -q -p no:cacheprovider -m cuda tests > $J/pytest_cuda.txt 2>&1 &
     wait
-    BENCH_PART=real bash scripts/gpu/e2e.sh > $J/bench_run.txt 2>&1
+    [ -z \"\$NO_REAL\" ] && BENCH_PART=real bash scripts/gpu/e2e.sh > $J/bench_run.txt 2>&1
     echo ok > /tmp/all.finished
   " > /tmp/all.log 2>&1 < /dev/null &
 fi
 snapshot() {
-  mkdir -p $J/now && cp -r benchmarks/results $J/now/ 2>/dev/null
+  mkdir -p $J/now
   for r in /tmp/runs/lego/cagegs/*/ /tmp/fid/runs/fid/cagegs/*/; do [ -f $r/deform_report.json ] && cp $r/deform_report.json $J/now/$(basename $r).json; done
   tar czf $OUT/gpu.tgz.part -C $J . 2>/dev/null && mv $OUT/gpu.tgz.part $OUT/gpu.tgz
 }

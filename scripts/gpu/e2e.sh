@@ -11,6 +11,9 @@
 cd "$(dirname "$0")/../.."
 T0=$(date +%s)
 LOG=$OUT/e2e_log.txt
+# Result files go straight under $OUT: a later device call copies the working tree again and would
+# overwrite anything written into the tracked benchmarks/results/.
+RES=$OUT/results; mkdir -p $RES
 say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a $LOG; }
 if [ ! -d /tmp/site/nerfstudio ]; then source scripts/gpu/env.sh; else
   export PYTHONPATH=/tmp/site:$PWD PATH=/tmp/site/bin:$PATH MAX_JOBS=16 PYTHONUNBUFFERED=1 TORCH_HOME=/tmp/torch_home
@@ -43,11 +46,12 @@ fi
 # Benchmarks that need no trained run (BENCH_PART=procedural runs only these, on a quiet GPU).
 bench_procedural() {
   [ -f /tmp/stage_bench_proc.done ] && return 0
-  python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --sampled \
-    --out benchmarks/results/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
-  python3 benchmarks/bench_slider.py --device cuda 2>&1 | tail -6 | tee -a $LOG
-  [ -n "$BENCH_DEFORM" ] && python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled 2>&1 | tail -12 | tee -a $LOG
-  [ -n "$SCALE" ] && python3 benchmarks/bench_scale.py --device cuda --n $SCALE 2>&1 | tail -6 | tee -a $LOG
+  [ -z "$SLIDER_ONLY" ] && python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 ${E2E_SAMPLED---sampled} \
+    --out $RES/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
+  python3 benchmarks/bench_slider.py --device cuda --out $RES/slider_cuda.json 2>&1 | tail -7 | tee -a $LOG
+  [ -n "$BENCH_DEFORM" ] && python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled \
+    --out $RES/deform_cuda.json 2>&1 | tail -12 | tee -a $LOG
+  [ -n "$SCALE" ] && python3 benchmarks/bench_scale.py --device cuda --n $SCALE --out $RES/scale_${SCALE}_cuda.json 2>&1 | tail -6 | tee -a $LOG
   touch /tmp/stage_bench_proc.done
   say "benchmarked (procedural)"
 }
@@ -114,8 +118,9 @@ PART=${BENCH_PART:-all}  # real: only the benchmarks on the trained lego; all: b
 [ "$PART" != real ] && bench_procedural
 [ "$PART" = procedural ] && exit 0
 if [ ! -f /tmp/stage_bench.done ]; then
-  python3 benchmarks/bench_e2e.py --device cuda --config $SRC --target $K/known_target.npy --sampled 2>&1 | tail -4 | tee -a $LOG
-  python3 scripts/gpu/silhouette.py $SRC benchmarks/results/silhouette_cuda.json --up z 2>&1 | tail -6 | tee -a $LOG
+  python3 benchmarks/bench_e2e.py --device cuda --config $SRC --target $K/known_target.npy --sampled \
+    --out $RES/e2e_lego_cuda.json 2>&1 | tail -4 | tee -a $LOG
+  python3 scripts/gpu/silhouette.py $SRC $RES/silhouette_cuda.json --up z 2>&1 | tail -6 | tee -a $LOG
   touch /tmp/stage_bench.done
   say "benchmarked"
 fi
@@ -124,6 +129,5 @@ fi
 mkdir -p /tmp/bundle/reports
 for r in $C/*/; do n=$(basename $r); cp $r/deform_report.json /tmp/bundle/reports/$n.json 2>/dev/null; cp $r/deform_report.png /tmp/bundle/reports/$n.png 2>/dev/null; done
 cp /tmp/train.log /tmp/bundle/ 2>/dev/null
-cp -r benchmarks/results /tmp/bundle/
 tar czf $OUT/results.tgz -C /tmp/bundle .
 say "done"

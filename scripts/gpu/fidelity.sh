@@ -10,11 +10,11 @@
 #      same held-out cameras: PSNR / PSNR on the object / SSIM / LPIPS (real weights only) / Chamfer,
 #      with the undeformed splat against the undeformed mesh as the ceiling.
 # Stages leave markers in /tmp, so calling it again on a still-warm machine continues.
-# Results: benchmarks/results/fidelity_<gpu>.{json,md,png}, copied to $OUT with the log.
+# Results: $OUT/results/fidelity_cuda.{json,md,png} and the ns-cage-eval JSONs, with the log.
 # Knobs (environment): MESH, TEXTURE, VIEWS (100), SIZE (400), ITERS (5000), TEST_VIEWS (24), BG (black).
 cd "$(dirname "$0")/../.."
 T0=$(date +%s)
-OUT=${OUT:-/tmp/fid_out}; mkdir -p $OUT
+OUT=${OUT:-/tmp/fid_out}; mkdir -p $OUT/results  # results straight under $OUT (see e2e.sh)
 LOG=$OUT/fidelity_log.txt
 say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a $LOG; }
 # EGL loaders (see the device README); the NVIDIA vendor file when the image does not register it.
@@ -71,7 +71,8 @@ C=$RUNS/fid/cagegs
 python3 scripts/gpu/fidelity.py evaluate --data $F/data --cages $K --ceiling $SRC \
   --test-views ${TEST_VIEWS:-24} --background ${BG:-black} \
   --row "ours (exact J + SH)=$C/ours/config.yml" --row "paper (sampled J)=$C/sampled/config.yml" \
-  --row "position-only=$C/pos/config.yml" --row "bbox scaling=$C/bbox/config.yml" 2>&1 | tee -a $LOG
+  --row "position-only=$C/pos/config.yml" --row "bbox scaling=$C/bbox/config.yml" \
+  --out-json $OUT/results/fidelity_cuda.json 2>&1 | tee -a $LOG
 for r in ours sampled pos bbox; do
   ns-cage-eval --load-config $C/$r/config.yml --source-config $SRC --output-json $F/eval_$r.json > /dev/null 2>&1
 done
@@ -84,5 +85,5 @@ for r in ("ours", "sampled", "pos", "bbox"):
         e = s.get("elongation", {}).get("p95")
         print(f"ns-cage-eval {r}: det J<=0 {s.get('det_nonpositive')}, outside {s.get('outside_count')}, elongation p95 {e}")
 PY
-cp benchmarks/results/fidelity_*.json benchmarks/results/fidelity_*.md benchmarks/results/fidelity_*.png $OUT/ 2>/dev/null
+cp $F/eval_*.json $OUT/results/ 2>/dev/null
 say "done"

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Fill the ignored folders that the GPU scripts carry to the device machine (run here, from the
 # repository root, with ../shared beside it and the package registries reachable):
-#   .whl      the wheels of ../shared/wheels plus what they miss on Python 3.12 there: tensorly
-#             (nerfstudio's splatfacto imports it), moderngl + glcontext (fidelity renders over EGL)
+#   .whl      the wheels of ../shared/wheels plus what they miss on Python 3.12 there: tensorly and nerfacc
+#             (ns-train imports them: splatfacto, the method list), moderngl + glcontext (fidelity renders over EGL)
 #   .gpudata  the lego scene, the meshes the scripts use, gsplat 1.5.3 as a fallback build
 #   .gl       the EGL / GL loader packages (device README)
 # Then: run(command="ITERS=3000 bash scripts/gpu/all.sh", carry=[".whl", ".gl", ".gpudata"]).
@@ -16,7 +16,7 @@ mkdir -p .whl .gpudata/meshes .gpudata/alt .gl
 cp -n $S/wheels/*.whl .whl/
 PIP="python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp"
 PLAT="--platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64"
-$PIP $PLAT -d .whl tensorly==0.10.0 moderngl==5.13.0 glcontext==3.1.0
+$PIP $PLAT -d .whl tensorly==0.10.0 nerfacc==0.5.2 moderngl==5.13.0 glcontext==3.1.0
 $PIP $PLAT -d .gpudata/alt gsplat==1.5.3
 [ -d .gpudata/lego ] || cp -r $S/data/multiview/lego .gpudata/
 cp -n $S/data/meshes/car/libigl_truck_shrec09.obj $S/data/meshes/car/khronos_CesiumMilkTruck.glb \

@@ -22,9 +22,9 @@ import torch  # noqa: E402
 
 
 def load(config: Path):
-    from nerfstudio.utils.eval_utils import eval_setup
+    from cagegs_ns.io.checkpoint import eval_setup_any_run
 
-    _, pipeline, _, _ = eval_setup(config, test_mode="inference")
+    _, pipeline, _, _ = eval_setup_any_run(config, test_mode="inference")
     pipeline.model.eval()
     return pipeline
 
