@@ -78,6 +78,21 @@ def _absolute_data_path(p: Path | None) -> Path | None:
     return Path(p).resolve() if Path(p).exists() else p
 
 
+def _is_registered_method(method_name: str) -> bool:
+    """Whether nerfstudio knows `method_name`. "splatfacto" is built in and "cagegs" is checked in
+    this package's entry points, which skips importing every method nerfstudio ships (seconds);
+    other names are looked up in nerfstudio's full method list."""
+    if method_name == "splatfacto":
+        return True
+    from importlib.metadata import entry_points
+
+    if method_name in {ep.name for ep in entry_points(group="nerfstudio.method_configs")}:
+        return True
+    from nerfstudio.configs.method_configs import all_methods
+
+    return method_name in all_methods
+
+
 def make_output_config(
     source_cfg: Any,
     output_dir: str | os.PathLike,
@@ -109,8 +124,6 @@ def make_output_config(
         ValueError: if `method_name` is not a registered nerfstudio method, or a name is empty or
             contains a path separator.
     """
-    from nerfstudio.configs.method_configs import all_methods
-
     for what, value in (
         ("experiment_name", experiment_name),
         ("method_name", method_name),
@@ -118,7 +131,9 @@ def make_output_config(
     ):
         if not value or "/" in value or "\\" in value or value in (".", ".."):
             raise ValueError(f"{what} must be a plain folder name, got {value!r}")
-    if method_name not in all_methods:
+    if not _is_registered_method(method_name):
+        from nerfstudio.configs.method_configs import all_methods
+
         raise ValueError(
             f"method {method_name!r} is not registered with nerfstudio (eval_setup looks it up); "
             f"known splatfacto-like methods: {sorted(m for m in all_methods if 'splat' in m or 'cage' in m)}"
