@@ -182,6 +182,43 @@ def _check_ply_output(out: Path, source: Path) -> None:
         raise FileNotFoundError(f"folder of --output-ply does not exist: {out.parent}")
 
 
+def _filter_sparse_samples(src_pts, source_filter: str) -> tuple[Any, str | None, dict[str, Any]]:
+    """Split the source samples into a dense core and scattered Gaussians (`split_sparse_samples`);
+    with --source-filter density keep the core. Returns (samples, a warning or None, report)."""
+    from cagegs_ns.targets import split_sparse_samples
+
+    split = split_sparse_samples(src_pts)
+    info: dict[str, Any] = {"filter": source_filter, "split": split.split}
+    if not split.split:
+        return src_pts, None, info
+    lo, hi = split.bbox_dense
+    pad = [0.05 * (b - a) for a, b in zip(lo, hi, strict=True)]
+    box = [a - d for a, d in zip(lo, pad, strict=True)] + [b + d for b, d in zip(hi, pad, strict=True)]
+    info.update(
+        sparse_fraction=split.sparse_fraction,
+        spacing_dense=split.spacing_dense,
+        spacing_sparse=split.spacing_sparse,
+        dense_bbox_padded=box,
+    )
+    what = (
+        f"{split.sparse_fraction:.0%} of the source samples are scattered Gaussians (k-NN spacing "
+        f"{split.spacing_sparse:.3g} against {split.spacing_dense:.3g} in the dense core)"
+    )
+    if source_filter == "density":
+        info["dropped"] = int((~split.dense).sum())
+        return (
+            src_pts[split.dense],
+            f"{what}: the cage is learned from the core (--source-filter density)",
+            info,
+        )
+    crop = " ".join(f"{v:.3g}" for v in box)
+    return (
+        src_pts,
+        f"{what}; they shape the cage too: --source-filter density or --crop-box {crop} leaves them out",
+        info,
+    )
+
+
 def load_manual_cages(source: Path, deformed: Path) -> tuple[Cage, Cage, list[str]]:
     """Reads and checks a manual cage pair; returns (source cage, deformed cage, warnings)."""
     from cagegs_ns.io.mesh import cage_is_closed_manifold, cage_signed_volume, read_cage
@@ -403,6 +440,11 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
 
         with timer.stage("sample_source"):
             src_pts = sample_source_points(splats, cmd.num_samples, crop_box=cmd.crop_box, seed=cmd.seed)
+            src_pts, density_note, report["source_density"] = _filter_sparse_samples(
+                src_pts, cmd.source_filter
+            )
+        if density_note:
+            notes.append(density_note)
         if cmd.target_yaw == "auto":
             from cagegs_ns.targets import rotate_target_about_up, search_yaw
 

@@ -530,6 +530,97 @@ YAW_CANDIDATES = (0.0, 90.0, 180.0, 270.0)
 about their up axis (``pairs.json`` lists 0, 90 and 270), and a cage deformation cannot rotate."""
 
 
+@dataclass
+class DensitySplit:
+    """Source samples split into a dense core (the object) and sparse scattered points (floaters,
+    background Gaussians), by :func:`split_sparse_samples`."""
+
+    dense: Tensor
+    """[P] bool: samples of the dense core."""
+    split: bool
+    """Whether the k-NN spacing is clearly bimodal (sparse spacing >= ``ratio`` x dense spacing,
+    and the sparse group holds between ``min_fraction`` and ``max_fraction`` of the samples); if
+    not, ``dense`` is all True."""
+    spacing_dense: float
+    """Median k-NN distance of the dense samples."""
+    spacing_sparse: float
+    """Median k-NN distance of the sparse samples (nan without a split)."""
+    bbox_dense: tuple[list[float], list[float]]
+    """(min xyz, max xyz) of the dense samples: a --crop-box candidate."""
+
+    @property
+    def sparse_fraction(self) -> float:
+        return float((~self.dense).double().mean()) if self.dense.numel() else 0.0
+
+
+def _otsu_threshold(values: np.ndarray, bins: int = 128) -> float:
+    """The threshold that maximises the between-class variance of ``values`` (Otsu 1979)."""
+    hist, edges = np.histogram(values, bins=bins)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w = np.cumsum(hist).astype(np.float64)
+    mu = np.cumsum(hist * centres)
+    total_w, total_mu = w[-1], mu[-1]
+    w1 = total_w - w
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (total_mu * w - mu * total_w) ** 2 / (w * w1)
+    between[~np.isfinite(between)] = -1.0
+    return float(edges[int(np.argmax(between)) + 1])
+
+
+def split_sparse_samples(
+    points: Tensor, k: int = 8, ratio: float = 6.0, min_fraction: float = 0.01, max_fraction: float = 0.5
+) -> DensitySplit:
+    """Separate a dense object from sparsely scattered samples by their k-NN spacing.
+
+    A trained splatfacto scene often holds, besides the object, Gaussians scattered around it
+    (random-initialisation survivors, background): opaque enough to be sampled, they widen the
+    source's bounding box so that the learned cage spends itself on them. Their spacing is many
+    times the object's. The log k-NN distances are split in two by Otsu's threshold; the split
+    counts only when the sparse group's median spacing is at least ``ratio`` times the dense one
+    (a real object's spacing varies by less: large flat Gaussians next to fine detail).
+
+    Args:
+        points: [P, 3] source samples.
+        k: neighbour whose distance is the spacing.
+        ratio: smallest sparse / dense spacing ratio that counts as a split.
+        min_fraction: smallest sparse fraction that counts as a split.
+        max_fraction: largest sparse fraction that counts as a split (scattered points are a
+            minority; a mostly sparse set is a scene, not an object with floaters).
+
+    Returns:
+        The split (see :class:`DensitySplit`).
+    """
+    pts = points.detach().to("cpu", torch.float64).numpy()
+    n = len(pts)
+    everything = torch.ones(n, dtype=torch.bool, device=points.device)
+
+    def bbox(mask: np.ndarray) -> tuple[list[float], list[float]]:
+        sel = pts[mask]
+        return sel.min(0).tolist(), sel.max(0).tolist()
+
+    if n <= 4 * (k + 1):
+        return DensitySplit(everything, False, float("nan"), float("nan"), bbox(np.ones(n, bool)))
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(pts).query(pts, k=k + 1)
+    spacing = np.maximum(dist[:, k], 1e-300)
+    logs = np.log(spacing)
+    t = _otsu_threshold(logs)
+    dense = logs <= t
+    frac_sparse = 1.0 - dense.mean()
+    if dense.all() or not dense.any():
+        return DensitySplit(
+            everything, False, float(np.median(spacing)), float("nan"), bbox(np.ones(n, bool))
+        )
+    d_med, s_med = float(np.median(spacing[dense])), float(np.median(spacing[~dense]))
+    if s_med < ratio * d_med or not (min_fraction <= frac_sparse <= max_fraction):
+        return DensitySplit(
+            everything, False, float(np.median(spacing)), float("nan"), bbox(np.ones(n, bool))
+        )
+    mask = torch.as_tensor(dense, device=points.device)
+    return DensitySplit(mask, True, d_med, s_med, bbox(dense))
+
+
 def rotation_about_up(yaw_deg: float, up: str | None = "y") -> np.ndarray:
     """[3, 3] rotation by ``yaw_deg`` about the axis ``up`` of a frame (y: :func:`yaw_rotation`)."""
     to_y = up_rotation(up)  # the frame's up axis → +y

@@ -351,3 +351,46 @@ def test_target_yaw_auto_finds_the_quarter_turn(tmp_path, source, capsys):
     assert rc == 0
     assert "target yaw auto → 270°" in printed, printed
     assert torch.isfinite(read_gaussian_ply(out).means).all()
+
+
+def test_scattered_source_gaussians_warn_and_filter(tmp_path, source, capsys):
+    """Opaque Gaussians scattered far around the object are named in a warning (with a crop box);
+    --source-filter density learns the cage from the object alone."""
+    import numpy as np
+
+    from cagegs_ns.io.mesh import read_cage
+    from cagegs_ns.io.ply import write_gaussian_ply
+    from cagegs_ns.types import Splats
+
+    rng = np.random.default_rng(0)
+    lo, hi = source.means.amin(0).double(), source.means.amax(0).double()
+    size = float((hi - lo).max())
+    n = 300
+    far = torch.tensor(rng.uniform(-3, 3, (n, 3)) * size, dtype=source.means.dtype) + lo.float()
+    pick = torch.arange(n) % source.num
+    floaters = Splats(far, source.quats[pick], source.scales[pick], torch.full((n, 1), 4.0),
+                      source.features_dc[pick], source.features_rest[pick])  # fmt: skip
+    both = Splats(
+        *[torch.cat([a, b]) for a, b in zip(source.as_dict().values(), floaters.as_dict().values())]
+    )
+    ply = tmp_path / "in.ply"
+    write_gaussian_ply(ply, both)
+    target = tmp_path / "target.npy"
+    np.save(target, source.means.double().numpy() * np.array([1.3, 1.0, 0.8]))
+    extents = {}
+    for mode in ("none", "density"):
+        out = tmp_path / f"out_{mode}.ply"
+        capsys.readouterr()
+        rc = _run(["--load-ply", str(ply), "--target", str(target), "--output-ply", str(out), "--device", "cpu",
+                   "--source-filter", mode, "--learn.num-steps", "5", "--learn.refine-steps", "0"])  # fmt: skip
+        captured = capsys.readouterr()
+        printed = " ".join((captured.out + captured.err).split())
+        assert rc == 0
+        assert "are scattered Gaussians" in printed, printed
+        if mode == "none":
+            assert "--source-filter density or --crop-box" in printed
+        else:
+            assert "the cage is learned from the core (--source-filter density)" in printed
+        verts = read_cage(out.with_name(f"{out.stem}.cage_source.obj")).verts
+        extents[mode] = float((verts.amax(0) - verts.amin(0)).max())
+    assert extents["density"] < 0.5 * extents["none"]  # the cage hugs the object, not the floaters

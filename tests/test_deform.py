@@ -292,6 +292,33 @@ def test_fast_core_takes_lambda_as_a_tensor():
     )
 
 
+def test_fast_core_is_cuda_graph_safe():
+    """What the CUDA graph captures may not create tensors from host data (a host-to-device copy,
+    which capture refuses: `x[0] = 1.0` on a CUDA tensor is one) nor read values back (a sync).
+    Checked on the CPU by recording every aten op of one update."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Recorder(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.ops: list[str] = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.ops.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    splats = _splats(64, seed=15, degree=3).to(torch.float32)
+    jac = torch.eye(3) + 0.3 * torch.randn(64, 3, 3, generator=torch.Generator().manual_seed(1))
+    lam = torch.tensor(0.5)
+    _fast_core(splats, splats.means + 0.1, jac, lam, DeformSettings(), None)  # fills the caches
+    for good in (None, torch.ones(64, dtype=torch.bool)):
+        with Recorder() as rec:
+            _fast_core(splats, splats.means + 0.1, jac, lam, DeformSettings(), good)
+        assert len(rec.ops) > 1000  # it did record the update
+        bad = [op for op in rec.ops if any(k in op for k in ("lift_fresh", "_local_scalar_dense", "nonzero"))]
+        assert bad == [], bad
+
+
 def test_fast_deform_graph_needs_cuda():
     splats = _splats(10, seed=13).to(torch.float32)
     with pytest.raises(ValueError, match="CUDA"):

@@ -22,6 +22,7 @@ from cagegs_ns.targets import (
     rotation_about_up,
     sample_source_points,
     search_yaw,
+    split_sparse_samples,
     up_rotation,
     yaw_rotation,
 )
@@ -461,3 +462,48 @@ def test_yaw_search_on_real_pairs_finds_the_listed_yaw(index):
     tgt = load_target(SHARED / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
     yaw, scores = search_yaw(src, tgt)
     assert yaw == float(pair["target_yaw_deg"]), scores
+
+
+# ---------------------------------------------------------------------- scattered Gaussians
+
+
+def _object_and_sheet(n_obj: int = 20000, n_sheet: int = 6000, seed: int = 0) -> tuple[Tensor, int]:
+    """A box surface (the object) and a wide slab of scattered points above it (floaters)."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    obj = trimesh.sample.sample_surface(trimesh.creation.box(extents=(0.3, 0.5, 0.3)), n_obj, seed=seed)[0]
+    sheet = np.c_[
+        rng.uniform(-1, 1, n_sheet), rng.uniform(-1.2, 1.2, n_sheet), rng.uniform(0.4, 0.9, n_sheet)
+    ]
+    return torch.tensor(np.r_[obj, sheet]), n_obj
+
+
+def test_split_sparse_samples_finds_the_object_among_floaters():
+    pts, n_obj = _object_and_sheet()
+    split = split_sparse_samples(pts)
+    assert split.split and split.dense[:n_obj].all() and not split.dense[n_obj:].any()
+    assert split.sparse_fraction == pytest.approx(6000 / 26000)
+    assert split.spacing_sparse > 6 * split.spacing_dense
+    lo, hi = np.array(split.bbox_dense[0]), np.array(split.bbox_dense[1])
+    assert np.allclose(hi - lo, [0.3, 0.5, 0.3], atol=0.01)
+
+
+@pytest.mark.parametrize("case", ["box", "graded", "scene"])
+def test_split_sparse_samples_leaves_objects_whole(case):
+    """Uniform surfaces, a surface whose density varies 8x (large flat Gaussians beside fine detail)
+    and a mostly sparse scene are not split."""
+    import trimesh
+
+    rng = np.random.default_rng(1)
+    if case == "box":
+        pts = trimesh.sample.sample_surface(trimesh.creation.box(extents=(1.0, 0.6, 0.4)), 20000, seed=1)[0]
+    elif case == "graded":
+        pts = trimesh.sample.sample_surface(trimesh.creation.icosphere(subdivisions=3), 40000, seed=1)[0]
+        keep = (pts[:, 0] > 0) | (rng.random(len(pts)) < 1 / 8)
+        pts = pts[keep]
+    else:
+        pts, _ = _object_and_sheet(n_obj=3000, n_sheet=20000)
+        pts = pts.numpy()
+    split = split_sparse_samples(torch.tensor(pts))
+    assert not split.split and split.dense.all()

@@ -294,6 +294,28 @@ def test_slider_fast_float32_path(cage_run):
     assert model._slider_graph is None  # CUDA graphs are for CUDA only
 
 
+def test_slider_falls_back_to_eager_when_capture_fails(cage_run, monkeypatch, capsys):
+    """A CUDA graph that cannot be captured leaves the slider working eagerly, with one warning."""
+    import cagegs_ns.ops.deform as deform_ops
+
+    config_path, src, _, _ = cage_run
+    model = _load(config_path).model
+    model.config.slider_precision = "float32"
+    calls = []
+
+    def refuse(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("capture refused")
+
+    monkeypatch.setattr(type(model), "_graph_wanted", lambda self: True)
+    monkeypatch.setattr(deform_ops, "FastDeformGraph", refuse)
+    for lam in (0.5, 1.0):
+        model.set_interpolation(lam)
+        _assert_at_lambda(model, src, lam, cov_rtol=1e-5)
+    assert len(calls) == 1 and model._graph_failed and model._slider_graph is None
+    assert "CUDA graph capture failed (RuntimeError: capture refused)" in capsys.readouterr().out
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_slider_replays_a_cuda_graph(cage_run):

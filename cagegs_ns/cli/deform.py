@@ -62,6 +62,10 @@ class DeformCommand:
     """Number of source and target points used to learn the cage."""
     crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
     """xmin ymin zmin xmax ymax zmax: learn the cage from the Gaussians inside this box only."""
+    source_filter: Literal["none", "density"] = "none"
+    """density: learn the cage from the dense core of the source samples only, dropping sparsely
+    scattered Gaussians (floaters, background) when their k-NN spacing is clearly apart from the
+    object's; none: use every sample (a warning names the scattered ones when there are any)."""
     keep_target_scale: bool = False
     """Write the result at the target's scale instead of the source's."""
     jacobian: Literal["exact", "sampled"] = "exact"

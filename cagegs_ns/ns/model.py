@@ -269,9 +269,7 @@ class CageGSModel(SplatfactoModel):
         whenever the buffers or parameters it reads were replaced; None where it does not apply
         (CPU, float64 slider, `slider_cuda_graph` off) or could not be captured (then the eager
         update runs, with one warning)."""
-        if not (self.config.slider_cuda_graph and self._use_fast_path() and self.means.device.type == "cuda"):
-            return None
-        if self._graph_failed:
+        if self._graph_failed or not self._graph_wanted():
             return None
         from cagegs_ns.ops.deform import DeformSettings, FastDeformGraph
 
@@ -295,6 +293,11 @@ class CageGSModel(SplatfactoModel):
                 return None
             self._slider_graph = graph
         return graph
+
+    def _graph_wanted(self) -> bool:
+        return (
+            bool(self.config.slider_cuda_graph) and self._use_fast_path() and self.means.device.type == "cuda"
+        )
 
     def _use_fast_path(self) -> bool:
         if self.config.slider_precision == "auto":

@@ -74,8 +74,9 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     """
     _check_quats(quats)
     norm = quats.norm(dim=-1, keepdim=True)
-    unit = torch.zeros(4, dtype=quats.dtype, device=quats.device)  # no host data: CUDA-graph safe
-    unit[0] = 1.0
+    # Built on the device (fill_, not `unit[0] = 1.0`, which copies a host scalar): CUDA-graph safe.
+    unit = torch.zeros(4, dtype=quats.dtype, device=quats.device)
+    unit[:1].fill_(1.0)
     q = torch.where(norm > 0, quats / norm.clamp(min=torch.finfo(quats.dtype).tiny), unit)
     w, x, y, z = q.unbind(-1)
     rows = [
@@ -280,9 +281,9 @@ def _sorted_frame(cols: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
     tiny = torch.finfo(stacked.dtype).tiny
     eps = torch.finfo(stacked.dtype).eps
     ex = torch.zeros_like(stacked[..., 0])
-    ex[..., 0] = 1.0
+    ex[..., 0].fill_(1.0)  # fill_ keeps it on the device (CUDA-graph safe)
     ey = torch.zeros_like(ex)
-    ey[..., 1] = 1.0
+    ey[..., 1].fill_(1.0)
     u0 = stacked[..., 0]
     ok0 = sigma[:, :1] > tiny
     u0 = torch.where(ok0, u0 / sigma[:, :1].clamp(min=tiny), ex)

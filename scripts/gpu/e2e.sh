@@ -82,8 +82,11 @@ if [ ! -f /tmp/stage_deform.done ]; then
   if [ -z "$QUICK" ]; then
   $D $MAN --jacobian sampled --timestamp gt_sampled 2>&1 | tail -2 | tee -a $LOG
   $D $MAN --mode bbox --timestamp gt_bbox 2>&1 | tail -2 | tee -a $LOG
-  $D --target $K/known_target.npy --timestamp learned 2>&1 | tail -4 | tee -a $LOG
-  $D --target .gpudata/meshes/libigl_truck_shrec09.obj --target-up y --source-up z --timestamp truck 2>&1 | tail -4 | tee -a $LOG
+  # The trained lego carries opaque Gaussians scattered around the object (random-init survivors):
+  # learn from the dense core and leave the scattered ones where they are.
+  L="--source-filter density --outside keep"
+  $D $L --target $K/known_target.npy --source-up z --timestamp learned 2>&1 | tail -5 | tee -a $LOG
+  $D $L --target .gpudata/meshes/libigl_truck_shrec09.obj --target-up y --source-up z --timestamp truck 2>&1 | tail -5 | tee -a $LOG
   fi
   touch /tmp/stage_deform.done
   say "deformed"
