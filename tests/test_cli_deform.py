@@ -371,7 +371,10 @@ def test_scattered_source_gaussians_warn_and_filter(tmp_path, source, capsys):
     floaters = Splats(far, source.quats[pick], source.scales[pick], torch.full((n, 1), 4.0),
                       source.features_dc[pick], source.features_rest[pick])  # fmt: skip
     both = Splats(
-        *[torch.cat([a, b]) for a, b in zip(source.as_dict().values(), floaters.as_dict().values())]
+        *[
+            torch.cat([a, b])
+            for a, b in zip(source.as_dict().values(), floaters.as_dict().values(), strict=True)
+        ]
     )
     ply = tmp_path / "in.ply"
     write_gaussian_ply(ply, both)
