@@ -14,25 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import torch
-from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
-
-
-def machine_info(device: str) -> dict:
-    info = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
-    info["cpu"] = cpu_model()
-    import os
-
-    info["cpu_cores"] = os.cpu_count()
-    if device == "cuda" and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-        info["cuda"] = torch.version.cuda
-    return info
+from _machine import machine_info  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dict:

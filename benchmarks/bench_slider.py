@@ -19,14 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
-from _machine import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _machine import machine_info  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PRECISIONS = {"float64": ("float64", True), "float32": ("float32", True), "float32-eager": ("float32", False)}
@@ -141,7 +140,7 @@ def main() -> None:
                 "N": n,
                 "sh_degree": args.sh_degree,
                 "precision": precision,
-                "cuda_graph": model._slider_graph is not None,
+                "cuda_graph": model._graph_wanted() and model._slider_graph is not None,
                 "first_s": first,
                 "median_s": statistics.median(times),
                 "min_s": min(times),
@@ -150,15 +149,7 @@ def main() -> None:
             cases.append(case)
             print(json.dumps(case))
         del model
-    info = {
-        "device": str(device),
-        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "load_average_1m_at_end": os.getloadavg()[0],
-    }
+    info = {"device": str(device), **machine_info(device)}  # load averages taken at the end
     out = args.out or RESULTS / f"slider_{device.type}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": info, "cases": cases}, indent=2) + "\n")

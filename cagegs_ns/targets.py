@@ -592,33 +592,28 @@ def split_sparse_samples(
     """
     pts = points.detach().to("cpu", torch.float64).numpy()
     n = len(pts)
-    everything = torch.ones(n, dtype=torch.bool, device=points.device)
 
-    def bbox(mask: np.ndarray) -> tuple[list[float], list[float]]:
-        sel = pts[mask]
-        return sel.min(0).tolist(), sel.max(0).tolist()
+    def whole(spacing: float) -> DensitySplit:
+        every = torch.ones(n, dtype=torch.bool, device=points.device)
+        return DensitySplit(every, False, spacing, float("nan"), (pts.min(0).tolist(), pts.max(0).tolist()))
 
     if n <= 4 * (k + 1):
-        return DensitySplit(everything, False, float("nan"), float("nan"), bbox(np.ones(n, bool)))
+        return whole(float("nan"))
     from scipy.spatial import cKDTree
 
     dist, _ = cKDTree(pts).query(pts, k=k + 1)
     spacing = np.maximum(dist[:, k], 1e-300)
     logs = np.log(spacing)
-    t = _otsu_threshold(logs)
-    dense = logs <= t
+    dense = logs <= _otsu_threshold(logs)
     frac_sparse = 1.0 - dense.mean()
     if dense.all() or not dense.any():
-        return DensitySplit(
-            everything, False, float(np.median(spacing)), float("nan"), bbox(np.ones(n, bool))
-        )
+        return whole(float(np.median(spacing)))
     d_med, s_med = float(np.median(spacing[dense])), float(np.median(spacing[~dense]))
     if s_med < ratio * d_med or not (min_fraction <= frac_sparse <= max_fraction):
-        return DensitySplit(
-            everything, False, float(np.median(spacing)), float("nan"), bbox(np.ones(n, bool))
-        )
-    mask = torch.as_tensor(dense, device=points.device)
-    return DensitySplit(mask, True, d_med, s_med, bbox(dense))
+        return whole(float(np.median(spacing)))
+    sel = pts[dense]
+    bbox = (sel.min(0).tolist(), sel.max(0).tolist())
+    return DensitySplit(torch.as_tensor(dense, device=points.device), True, d_med, s_med, bbox)
 
 
 def rotation_about_up(yaw_deg: float, up: str | None = "y") -> np.ndarray:

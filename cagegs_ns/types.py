@@ -115,6 +115,5 @@ class Cage:
         return Cage(verts, self.faces)
 
     def to(self, *args, **kwargs) -> Cage:
-        return Cage(
-            self.verts.to(*args, **kwargs), self.faces.to(device=self.verts.to(*args, **kwargs).device)
-        )
+        verts = self.verts.to(*args, **kwargs)
+        return Cage(verts, self.faces.to(device=verts.device))

@@ -185,6 +185,11 @@ def _draw_batches(
     return torch.stack(a).to(device), torch.stack(b).to(device)
 
 
+def _lr_decay(cfg: CageLearnConfig, frac: float) -> float:
+    """Learning-rate factor at the fraction ``frac`` of a stage: ``lr_decay`` per ``lr_decay_at`` passed."""
+    return cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
+
+
 LOG_EVERY = 10
 """Steps between reads of the loss values (each read waits for the GPU; the history keeps every step)."""
 
@@ -311,9 +316,8 @@ def _refine_deformed_cage(
         cfg.refine_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
     )
     for step in range(cfg.refine_steps):
-        frac = step / max(1, cfg.refine_steps)
         for g in optim.param_groups:  # the first stage's schedule
-            g["lr"] = cfg.refine_lr * cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
+            g["lr"] = cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps))
         bi, ti = batches_s[step], batches_t[step]
         ns = None if pool_normals is None else pool_normals[bi]
         terms = _loss_terms(cfg, pool[bi], tgt[ti], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns)
@@ -417,7 +421,7 @@ def learn_cages(
         log = _LossLog(history, bar, task)
         for step in range(cfg.num_steps):
             frac = step / max(1, cfg.num_steps)
-            decay = cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
+            decay = _lr_decay(cfg, frac)
             frozen = step < warmup_steps
             for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
                 g["lr"] = lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0)

@@ -88,7 +88,7 @@ class CageGSModelConfig(SplatfactoModelConfig):
     CPU."""
     slider_cuda_graph: bool = True
     """On CUDA with the float32 update, capture the λ update once as a CUDA graph and replay it on
-    every slider move (the eager update is launch-bound: ~2000 small kernels)."""
+    every slider move (the eager update is launch-bound: ~2,800 small kernels)."""
 
 
 class _CageViewerControl(ViewerControl):

@@ -420,8 +420,13 @@ def apply_deformation_fast(
     settings = settings or DeformSettings()
     lam = _check_lambda(lam)
     _check_field(splats, deformed_means, jacobian)
+    return _fast_core(splats, deformed_means, jacobian, lam, settings, _nonfinite_mask(splats))
+
+
+def _nonfinite_mask(splats: Splats) -> Tensor | None:
+    """:func:`_finite_rows` for :func:`_fast_core`: None when every Gaussian is finite (one sync)."""
     good = _finite_rows(splats)
-    return _fast_core(splats, deformed_means, jacobian, lam, settings, None if bool(good.all()) else good)
+    return None if bool(good.all()) else good
 
 
 def _fast_core(
@@ -482,7 +487,7 @@ def _fast_core(
 class FastDeformGraph:
     """:func:`apply_deformation_fast` of fixed Gaussians at any λ, captured once as a CUDA graph.
 
-    The eager update launches about two thousand small kernels (two batched Jacobi SVDs and the SH
+    The eager update launches about 2,800 small kernels (two batched Jacobi SVDs and the SH
     rotation), so for interactive λ the launches, not the arithmetic, set the time. This class
     runs the update twice to warm up, captures it once with λ as a device scalar, and each call
     then writes λ and replays the graph: the same kernels on the same memory, no Python between
@@ -514,11 +519,10 @@ class FastDeformGraph:
         for name, t in (("deformed_means", deformed_means), ("jacobian", jacobian)):
             if t.dtype != dtype or t.device != device:
                 raise ValueError(f"{name} must be {dtype} on {device}, got {t.dtype} on {t.device}")
-        self._inputs = (*splats.as_dict().values(), deformed_means, jacobian)
-        self._key = self._key_of(self._inputs)
+        self._inputs = (*splats.as_dict().values(), deformed_means, jacobian)  # kept alive
+        self._key = self._key_of(splats, deformed_means, jacobian)
         settings = settings or DeformSettings()
-        good = _finite_rows(splats)
-        good = None if bool(good.all()) else good
+        good = _nonfinite_mask(splats)
         self._lam = torch.zeros((), dtype=dtype, device=device)
 
         def run() -> Splats:
@@ -535,12 +539,15 @@ class FastDeformGraph:
             self._out = run()
 
     @staticmethod
-    def _key_of(tensors: tuple[Tensor, ...]) -> tuple[tuple[int, tuple[int, ...], torch.dtype], ...]:
+    def _key_of(
+        splats: Splats, deformed_means: Tensor, jacobian: Tensor
+    ) -> tuple[tuple[int, tuple[int, ...], torch.dtype], ...]:
+        tensors = (*splats.as_dict().values(), deformed_means, jacobian)
         return tuple((t.data_ptr(), tuple(t.shape), t.dtype) for t in tensors)
 
     def matches(self, splats: Splats, deformed_means: Tensor, jacobian: Tensor) -> bool:
         """Whether these are the captured tensors (same storage, shapes and dtypes)."""
-        return self._key == self._key_of((*splats.as_dict().values(), deformed_means, jacobian))
+        return self._key == self._key_of(splats, deformed_means, jacobian)
 
     def __call__(self, lam: float) -> Splats:
         """The Gaussians at ``lam``. The returned tensors are the graph's own outputs: the next
