@@ -7,7 +7,8 @@ the peak is ``torch.cuda.max_memory_allocated`` per stage.
 
 Stages:
     mvc           chunked MVC of every centre (deformed means and W only, no Jacobian)
-    field         ``compute_deformation``: means + J with the chosen scheme (exact: MVC included)
+    field         ``compute_deformation``: means + J with the chosen scheme (exact: MVC included;
+                  'exact' runs the fused kernel when it builds, 'exact_torch' PyTorch's reverse-mode AD)
     cov_sh        ``apply_deformation`` at λ = 1 (float64 SVD covariance update + SH rotation)
     fast          ``apply_deformation_fast`` in float32 (the viewer slider path)
 
@@ -60,6 +61,7 @@ def _problem(n: int, device: torch.device, seed: int = 0):
 
 
 def _worker(n: int, scheme: str, device_name: str) -> dict:
+    from cagegs_ns.ops import native
     from cagegs_ns.ops.deform import (
         DeformSettings,
         _mvc_means,
@@ -71,7 +73,13 @@ def _worker(n: int, scheme: str, device_name: str) -> dict:
     device = torch.device(device_name)
     cuda = device.type == "cuda"
     splats, cage_s, cage_d = _problem(n, device)
-    settings = DeformSettings(jacobian=scheme)
+    settings = DeformSettings(
+        jacobian="exact" if scheme.startswith("exact") else scheme,
+        jacobian_backend="torch" if scheme == "exact_torch" else "auto",
+    )
+    build_t0 = time.perf_counter()
+    native_ok = scheme == "exact" and native.available(device)
+    build_s = time.perf_counter() - build_t0
     if cuda:  # warm-up (kernels, cuBLAS/cuSOLVER handles) on a small problem
         small, _, _ = _problem(2048, device, seed=1)
         f = compute_deformation(small.means, cage_s, cage_d, settings)
@@ -80,6 +88,9 @@ def _worker(n: int, scheme: str, device_name: str) -> dict:
         torch.cuda.synchronize()
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out: dict = {"n": n, "scheme": scheme, "device": device_name, "stages": {}}
+    if scheme == "exact":
+        out["native_kernel"] = native_ok
+        out["native_load_s"] = build_s  # the build itself when the cache was empty
 
     def stage(name, fn):
         if cuda:
@@ -127,12 +138,12 @@ def _run(n: int, scheme: str, device: str, threads: int | None) -> dict:
 def _table(rows: list[dict], device: str) -> str:
     mem_key = "peak_alloc_mib" if device == "cuda" else "peak_rss_mib"
     lines = [
-        f"{'N':>9} {'scheme':>8} {'stage':>7} {'seconds':>9} {'us/gauss':>9} {'peak MiB':>9}",
+        f"{'N':>9} {'scheme':>11} {'stage':>7} {'seconds':>9} {'us/gauss':>9} {'peak MiB':>9}",
     ]
     for r in rows:
         for name, st in r["stages"].items():
             lines.append(
-                f"{r['n']:>9,} {r['scheme']:>8} {name:>7} {st['seconds']:>9.3f} {st['us_per_gaussian']:>9.2f} "
+                f"{r['n']:>9,} {r['scheme']:>11} {name:>7} {st['seconds']:>9.3f} {st['us_per_gaussian']:>9.2f} "
                 f"{st.get(mem_key, float('nan')):>9.0f}"
             )
     return "\n".join(lines)
@@ -144,7 +155,9 @@ def main() -> None:
     )
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--schemes", nargs="+", default=["exact", "sampled"], choices=["exact", "sampled"])
+    parser.add_argument(
+        "--schemes", nargs="+", default=["exact", "sampled"], choices=["exact", "exact_torch", "sampled"]
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--worker", nargs=2, metavar=("N", "SCHEME"), help=argparse.SUPPRESS)

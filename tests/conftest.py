@@ -35,6 +35,15 @@ def torch_home(tmp_path_factory) -> Path:
     return home
 
 
+@pytest.fixture(scope="session", autouse=True)
+def native_cache(tmp_path_factory) -> Path:
+    """Builds of the fused MVC-Jacobian kernel go to a per-session folder (CAGEGS_CACHE, inherited by
+    subprocesses), so every test session builds it from the source it tests."""
+    path = tmp_path_factory.mktemp("cagegs_cache")
+    os.environ["CAGEGS_CACHE"] = str(path)
+    return path
+
+
 @pytest.fixture(scope="session")
 def alexnet_stub(torch_home: Path) -> Path:
     """Make sure the AlexNet weights file exists under TORCH_HOME (writes the offline stub if not)."""

@@ -51,6 +51,7 @@ _CHOICES = {
     "covariance": ("jacobian", "keep"),
     "outside": ("deform", "keep"),
     "mode": ("cage", "bbox"),
+    "jacobian_backend": ("auto", "native", "torch"),
 }
 
 
@@ -65,6 +66,10 @@ class DeformSettings:
     """Sampled Gaussians of the 'sampled' scheme."""
     jacobian_batch: int = 200
     """Gaussians per autograd batch of the 'sampled' scheme."""
+    jacobian_backend: Literal["auto", "native", "torch"] = "auto"
+    """How the 'exact' scheme computes J: 'native', the fused MVC-Jacobian kernel
+    (:mod:`cagegs_ns.ops.native`); 'torch', reverse-mode AD in PyTorch; 'auto', the kernel when it
+    builds on this machine, else PyTorch (``CAGEGS_NATIVE=0`` forces PyTorch)."""
     covariance: Literal["jacobian", "keep"] = "jacobian"
     """'jacobian': Σ' = J Σ J^T via the SVD of J·R·S; 'keep': rotations and scales unchanged (a
     position-only baseline as in NeuralCage/GSDeformer-style methods; set `rotate_sh` False too for a
@@ -255,7 +260,13 @@ def compute_deformation(
         stats["jacobian"] = "bbox"
     elif settings.jacobian == "exact":
         deformed, jac, wsum, num_fixed = exact_jacobian(
-            means, cage_src.verts, cage_dst.verts, cage_src.faces, settings.chunk_elements, progress
+            means,
+            cage_src.verts,
+            cage_dst.verts,
+            cage_src.faces,
+            settings.chunk_elements,
+            progress,
+            backend=settings.jacobian_backend,
         )
         inside = wsum > 0
         stats["surface_fixups"] = num_fixed

@@ -16,6 +16,15 @@ position is still the exact (barycentric) one. Away from the surface J matches c
 to ~1e-9; closer, the MVC formula itself loses digits: ~1e-7 at 1e-5 from a face, ~1e-5 at 1e-6
 (distances for a unit-size cage).
 
+By default the exact path runs the fused kernel of :mod:`cagegs_ns.ops.native` (the same formula,
+differentiated forward in registers, one point per thread; built on first use with ``nvcc`` or
+the C++ compiler) and sends only the points it flags (on the surface, or a non-finite result) to
+the PyTorch path above. Inside the cage the two agree to ~1e-12 (99% of points within 1e-10);
+close to the planes of other faces the formula itself is ill-conditioned and they differ by up to
+~1e-8 inside and ~1e-4 outside (against a 50-digit reference the kernel is the more accurate one
+at the worst inside points; outside either may be). ``backend="torch"`` (or ``CAGEGS_NATIVE=0``)
+keeps everything in PyTorch.
+
 Sampled path (:func:`sampled_jacobian`): the paper's scheme, kept for benchmarks: reverse-mode J
 of ``num_samples`` random points in batches of ``batch_size``, copied to every other point from
 its nearest sample (in source space).
@@ -28,6 +37,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from cagegs_ns.ops import native
 from cagegs_ns.ops.mvc import chunk_slices, default_chunk_elements, mvc_unnormalised
 
 Progress = Callable[[int, int], None]
@@ -41,6 +51,12 @@ _FD_STEP = 1e-4
 
 _TOUCH_TOL = 1e-9
 """Faces within this distance (relative) of a point's nearest face count as touching it."""
+
+NATIVE_CHUNK_POINTS = {"cpu": 65_536, "cuda": 4_194_304}
+"""Points per fused-kernel call when ``chunk_elements`` is not given (chunks only pace the progress
+reports: the kernel holds nothing per point-face pair)."""
+
+BACKENDS = ("auto", "native", "torch")
 
 
 def _check_inputs(points: Tensor, verts_src: Tensor, verts_dst: Tensor, faces: Tensor) -> None:
@@ -179,6 +195,18 @@ def _map_and_jacobian(
     return mapped, jac, wsum, num_bad
 
 
+def _map_and_jacobian_native(
+    points: Tensor, verts_src: Tensor, disp: Tensor, faces: Tensor, scale: float
+) -> tuple[Tensor, Tensor, Tensor, int]:
+    """:func:`_map_and_jacobian` by the fused kernel; flagged points go through PyTorch."""
+    mapped, jac, wsum, flag = native.map_and_jacobian(points, verts_src, disp, faces, scale)
+    idx = flag.nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return mapped, jac, wsum, 0
+    m, j, w, num_fixed = _map_and_jacobian(points[idx], verts_src, disp, faces)
+    return mapped.index_copy(0, idx, m), jac.index_copy(0, idx, j), wsum.index_copy(0, idx, w), num_fixed
+
+
 def exact_jacobian(
     points: Tensor,
     verts_src: Tensor,
@@ -186,6 +214,7 @@ def exact_jacobian(
     faces: Tensor,
     chunk_elements: int | None = None,
     progress: Progress | None = None,
+    backend: str = "auto",
 ) -> tuple[Tensor, Tensor, Tensor, int]:
     """Deformed positions and exact Jacobians of every point, in chunks (float64).
 
@@ -194,8 +223,10 @@ def exact_jacobian(
         verts_src: [V, 3] source cage C.
         verts_dst: [V, 3] deformed cage C' (same vertex order).
         faces: [F, 3] int64 faces, outward winding.
-        chunk_elements: point-face pairs per chunk (None: a device-dependent default).
+        chunk_elements: point-face pairs per chunk (None: a device and backend default).
         progress: optional ``progress(done, total)`` callback.
+        backend: ``"auto"`` (the fused kernel when it builds, else PyTorch, with one warning),
+            ``"native"`` (the kernel or an error) or ``"torch"``.
 
     Returns:
         deformed: [P, 3] float64 ``μ' = φ(x)·C'``.
@@ -206,6 +237,8 @@ def exact_jacobian(
         Non-finite points are left as they are: deformed = x, J = I.
     """
     _check_inputs(points, verts_src, verts_dst, faces)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     device = points.device
     vs = verts_src.detach().to(device=device, dtype=torch.float64)
     disp = verts_dst.detach().to(device=device, dtype=torch.float64) - vs
@@ -215,13 +248,26 @@ def exact_jacobian(
     jac = torch.empty(num, 3, 3, dtype=torch.float64, device=device)
     wsum = torch.empty(num, dtype=torch.float64, device=device)
     eye = torch.eye(3, dtype=torch.float64, device=device)
-    budget = chunk_elements or default_chunk_elements(device)
+    if backend == "native":
+        native.load(device)  # raises NativeBuildError with the reason
+        use_native = True
+    else:
+        use_native = backend == "auto" and native.available(device)
+    if use_native:
+        default = NATIVE_CHUNK_POINTS.get(device.type, NATIVE_CHUNK_POINTS["cuda"])
+        slices = chunk_slices(num, faces.shape[0], chunk_elements or default * faces.shape[0])
+        scale = float(_bbox_diagonal(vs))
+    else:
+        slices = chunk_slices(num, faces.shape[0], chunk_elements or default_chunk_elements(device))
     num_fixed = 0
-    for sl in chunk_slices(num, faces.shape[0], budget):
+    for sl in slices:
         x = points[sl].detach().to(torch.float64)
         finite = torch.isfinite(x).all(-1)
         x_safe = torch.where(finite[:, None], x, torch.zeros_like(x))
-        m, j, w, nf = _map_and_jacobian(x_safe, vs, disp, faces)
+        if use_native:
+            m, j, w, nf = _map_and_jacobian_native(x_safe, vs, disp, faces, scale)
+        else:
+            m, j, w, nf = _map_and_jacobian(x_safe, vs, disp, faces)
         num_fixed += nf
         deformed[sl] = torch.where(finite[:, None], m, x)
         jac[sl] = torch.where(finite[:, None, None], j, eye)

@@ -1,0 +1,238 @@
+"""The fused MVC + exact-Jacobian kernel (``csrc/mvc_jacobian.cu``), built on first use.
+
+The PyTorch path (:mod:`cagegs_ns.ops.jacobian`) differentiates the MVC formula by reverse-mode
+AD over [points × faces] tensors, so every intermediate goes through memory three times. The
+kernel computes the same formula per point in registers, carrying the gradient forward (dual
+numbers with three tangents): on CUDA it is built with ``nvcc`` for the GPU's own architecture, on
+the CPU with the system C++ compiler (threads over points). Both are plain C libraries loaded with
+``ctypes``: no PyTorch headers, so a build takes seconds, not the minutes of a torch extension.
+
+Builds are cached under ``$CAGEGS_CACHE`` (default ``~/.cache/cagegs_ns``), keyed by the source,
+the compiler and its flags. ``CAGEGS_NATIVE=0`` turns the kernel off; a missing compiler or a
+failed build falls back to PyTorch with one warning that says why.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("csrc") / "mvc_jacobian.cu"
+
+_LOCK = threading.Lock()
+_LIBS: dict[str, ctypes.CDLL | None] = {}
+_ERRORS: dict[str, str] = {}
+_WARNED: set[str] = set()
+
+_ARGTYPES = [
+    ctypes.c_void_p,  # points
+    ctypes.c_int64,  # num_p
+    ctypes.c_void_p,  # verts
+    ctypes.c_void_p,  # disp
+    ctypes.c_int64,  # num_v
+    ctypes.c_void_p,  # faces
+    ctypes.c_int64,  # num_f
+    ctypes.c_double,  # scale
+    ctypes.c_void_p,  # mapped
+    ctypes.c_void_p,  # jac
+    ctypes.c_void_p,  # wsum
+    ctypes.c_void_p,  # flag
+]
+
+
+class NativeBuildError(RuntimeError):
+    """The kernel could not be built or loaded (the message says why)."""
+
+
+def enabled() -> bool:
+    """False when ``CAGEGS_NATIVE`` is set to 0/false/no/off."""
+    return os.environ.get("CAGEGS_NATIVE", "1").strip().lower() not in {"0", "false", "no", "off"}
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("CAGEGS_CACHE") or Path.home() / ".cache" / "cagegs_ns") / "native"
+
+
+def _cxx() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _nvcc() -> str | None:
+    for root in (os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH")):
+        if root and (Path(root) / "bin" / "nvcc").exists():
+            return str(Path(root) / "bin" / "nvcc")
+    if shutil.which("nvcc"):
+        return shutil.which("nvcc")
+    default = Path("/usr/local/cuda/bin/nvcc")
+    return str(default) if default.exists() else None
+
+
+def _version(tool: str) -> str:
+    try:
+        out = subprocess.run([tool, "--version"], capture_output=True, text=True, timeout=60)
+        return out.stdout + out.stderr
+    except (OSError, subprocess.SubprocessError) as exc:
+        return repr(exc)
+
+
+def _build_command(key: str, out: Path) -> list[str]:
+    if key == "cpu":
+        cxx = _cxx()
+        if cxx is None:
+            raise NativeBuildError("no C++ compiler found (set CXX, or install g++)")
+        return [
+            cxx,
+            "-O3",
+            "-pthread",
+            "-shared",
+            "-fPIC",
+            "-std=c++14",
+            "-x",
+            "c++",
+            str(SOURCE),
+            "-o",
+            str(out),
+        ]
+    nvcc = _nvcc()
+    if nvcc is None:
+        raise NativeBuildError("nvcc not found (set CUDA_HOME, or put nvcc on PATH)")
+    arch = key.split("_", 1)[1]  # e.g. "90"
+    return [
+        nvcc, "-O3", "-shared", "-Xcompiler", "-fPIC", "-std=c++14",
+        f"-gencode=arch=compute_{arch},code=[sm_{arch},compute_{arch}]",
+        str(SOURCE), "-o", str(out),
+    ]  # fmt: skip
+
+
+def _device_key(device: torch.device) -> str:
+    if device.type == "cpu":
+        return "cpu"
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        return f"cuda_{major}{minor}"
+    raise NativeBuildError(f"no native kernel for device type {device.type!r}")
+
+
+def _build(key: str) -> ctypes.CDLL:
+    if not SOURCE.exists():
+        raise NativeBuildError(f"kernel source missing: {SOURCE}")
+    probe = _build_command(key, Path("OUT"))
+    digest = hashlib.sha256(SOURCE.read_bytes())
+    digest.update(" ".join(probe).encode())
+    digest.update(_version(probe[0]).encode())
+    lib_path = cache_dir() / f"mvc_jacobian_{key}_{digest.hexdigest()[:16]}.so"
+    if not lib_path.exists():
+        lib_path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=lib_path.parent) as tmp:
+            tmp_out = Path(tmp) / lib_path.name
+            cmd = _build_command(key, tmp_out)
+            try:
+                res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+            except (OSError, subprocess.SubprocessError) as exc:
+                raise NativeBuildError(f"{cmd[0]} failed to run: {exc}") from exc
+            if res.returncode != 0 or not tmp_out.exists():
+                tail = (res.stderr or res.stdout).strip().splitlines()[-12:]
+                raise NativeBuildError(f"build failed ({' '.join(cmd)}):\n" + "\n".join(tail))
+            os.replace(tmp_out, lib_path)
+    try:
+        lib = ctypes.CDLL(str(lib_path))
+    except OSError as exc:
+        raise NativeBuildError(f"could not load {lib_path}: {exc}") from exc
+    if key == "cpu":
+        fn = lib.cagegs_mvc_jacobian_cpu
+        fn.argtypes = _ARGTYPES + [ctypes.c_int]
+    else:
+        fn = lib.cagegs_mvc_jacobian_cuda
+        fn.argtypes = _ARGTYPES + [ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    return lib
+
+
+def load(device: torch.device | str) -> ctypes.CDLL:
+    """The built library for ``device`` (building it once); raises :class:`NativeBuildError`."""
+    key = _device_key(torch.device(device))
+    with _LOCK:
+        if key not in _LIBS:
+            try:
+                _LIBS[key] = _build(key)
+            except NativeBuildError as exc:
+                _LIBS[key] = None
+                _ERRORS[key] = str(exc)
+        lib = _LIBS[key]
+    if lib is None:
+        raise NativeBuildError(_ERRORS[key])
+    return lib
+
+
+def available(device: torch.device | str, warn: bool = True) -> bool:
+    """Whether the kernel can run on ``device`` (builds it on first call; warns once if not)."""
+    if not enabled():
+        return False
+    try:
+        load(device)
+        return True
+    except NativeBuildError as exc:
+        key = str(torch.device(device).type)
+        if warn and key not in _WARNED:
+            _WARNED.add(key)
+            warnings.warn(
+                f"fused MVC-Jacobian kernel unavailable on {key}, using the slower PyTorch path: {exc}",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        return False
+
+
+def map_and_jacobian(
+    points: Tensor, verts: Tensor, disp: Tensor, faces: Tensor, scale: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Cage map, exact J and W of finite points, by the fused kernel (no surface fix-up).
+
+    Args:
+        points: [P, 3] float64 finite points.
+        verts: [V, 3] float64 source cage; disp: [V, 3] float64 ``C' - C``; faces: [F, 3] int64.
+        scale: the source cage's bounding-box diagonal.
+
+    Returns:
+        mapped [P, 3], jac [P, 3, 3], wsum [P] (float64) and flag [P] bool: True where the kernel
+        left the point to the PyTorch path (on the cage surface, or a non-finite result); the
+        other outputs are undefined there.
+    """
+    device = points.device
+    lib = load(device)
+    pts = points.detach().to(torch.float64).contiguous()
+    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    dv = disp.detach().to(device=device, dtype=torch.float64).contiguous()
+    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    num = pts.shape[0]
+    mapped = torch.empty(num, 3, dtype=torch.float64, device=device)
+    jac = torch.empty(num, 3, 3, dtype=torch.float64, device=device)
+    wsum = torch.empty(num, dtype=torch.float64, device=device)
+    flag = torch.empty(num, dtype=torch.uint8, device=device)
+    args = [
+        pts.data_ptr(), num, vs.data_ptr(), dv.data_ptr(), vs.shape[0], fc.data_ptr(), fc.shape[0],
+        float(scale), mapped.data_ptr(), jac.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
+    ]  # fmt: skip
+    if device.type == "cuda":
+        with torch.cuda.device(device):
+            stream = torch.cuda.current_stream(device).cuda_stream
+            code = lib.cagegs_mvc_jacobian_cuda(*args, ctypes.c_void_p(stream))
+        if code != 0:
+            raise RuntimeError(f"fused MVC-Jacobian kernel launch failed (cudaError {code})")
+    else:
+        if lib.cagegs_mvc_jacobian_cpu(*args, torch.get_num_threads()) != 0:
+            raise RuntimeError("fused MVC-Jacobian kernel could not start its threads")
+    return mapped, jac, wsum, flag.bool()
