@@ -3,7 +3,10 @@
 Runs the job in-process, split by stage, for a real run (``--load-config``) and/or synthetic
 sources of N Gaussians (the package's procedural splat written to a .ply), with the exact Jacobian
 and the paper's sampled scheme in the same process. Each case runs twice; the second (warm) run is
-reported and the first (cold: CUDA context, kernels) is kept as ``cold_total_s``.
+reported and the first (cold: CUDA context, kernels) is kept as ``cold_total_s`` and
+``cold_stages_s``. ``--torch-exact`` adds the exact J by PyTorch's reverse-mode AD instead of the
+fused kernel (``CAGEGS_NATIVE=0`` for that case); ``--eager-learn`` adds cage learning without
+CUDA graphs (``CageLearnConfig.cuda_graph=False``).
 
 Usage:
     python benchmarks/bench_e2e.py --device cuda --n 200000 1000000 --target mesh.obj
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -23,12 +27,61 @@ from _machine import machine_info  # noqa: E402  (benchmarks/ is on sys.path whe
 
 
 def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dict:
+    from cagegs_ns.ops import native
+
+    scheme = cmd_kwargs.get("jacobian", "exact")
+    torch_only = scheme == "exact_torch"
+    saved_env = os.environ.get("CAGEGS_NATIVE")
+    if torch_only:
+        os.environ["CAGEGS_NATIVE"] = "0"
+    try:
+        results = _repeat(cmd_kwargs, device, repeats)
+        backend = "native" if native.available(device) else "torch"
+    finally:
+        if torch_only:
+            if saved_env is None:
+                os.environ.pop("CAGEGS_NATIVE", None)
+            else:
+                os.environ["CAGEGS_NATIVE"] = saved_env
+    total, outcome, peak = results[-1]
+    row = {
+        "case": label,
+        "num_gaussians": outcome.report.get("num_gaussians"),
+        "jacobian": scheme,
+        "jacobian_backend": "torch" if scheme in ("exact_torch", "sampled") else backend,
+        "learn_cuda_graph": bool(outcome.report.get("learning", {}).get("cuda_graph", False)),
+        "total_s": total,
+        "cold_total_s": results[0][0],
+        "stages_s": outcome.timings,
+        "cold_stages_s": results[0][1].timings,
+        "deformation_stages_s": outcome.timings.get("mvc_jacobian", 0.0)
+        + outcome.timings.get("covariance_sh", 0.0),
+        "peak_gpu_memory_gib": None if peak is None else peak / 2**30,
+        "chamfer_before": outcome.report.get("learning", {}).get("chamfer_before"),
+        "chamfer_after": outcome.report.get("learning", {}).get("chamfer_after"),
+    }
+    print(
+        f"{label:40s} N={row['num_gaussians']:>9,} J={row['jacobian']:11s} total {total:7.2f}s "
+        f"(cold {results[0][0]:.2f}s) deform-stages {row['deformation_stages_s']:.3f}s "
+        + " ".join(f"{k}={v:.2f}" for k, v in outcome.timings.items())
+        + ("" if peak is None else f" peak {peak / 2**30:.2f} GiB")
+    )
+    return row
+
+
+def _repeat(cmd_kwargs: dict, device: str, repeats: int) -> list:
+    from cagegs_ns.cage.learn import CageLearnConfig
     from cagegs_ns.cli.deform import DeformCommand
     from cagegs_ns.pipeline import deform
 
     results = []
     for r in range(repeats):
         kwargs = dict(cmd_kwargs)
+        if kwargs.get("jacobian") == "exact_torch":
+            kwargs["jacobian"] = "exact"
+        if kwargs.get("jacobian") == "exact_eager_learn":
+            kwargs["jacobian"] = "exact"
+            kwargs["learn"] = CageLearnConfig(cuda_graph=False)
         if "timestamp" in kwargs:
             kwargs["timestamp"] = f"{kwargs['timestamp']}_{r}"
         if "output_ply" in kwargs:
@@ -44,27 +97,7 @@ def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dic
         total = time.perf_counter() - t0
         peak = torch.cuda.max_memory_allocated() if device == "cuda" else None
         results.append((total, outcome, peak))
-    total, outcome, peak = results[-1]
-    row = {
-        "case": label,
-        "num_gaussians": outcome.report.get("num_gaussians"),
-        "jacobian": cmd_kwargs.get("jacobian", "exact"),
-        "total_s": total,
-        "cold_total_s": results[0][0],
-        "stages_s": outcome.timings,
-        "deformation_stages_s": outcome.timings.get("mvc_jacobian", 0.0)
-        + outcome.timings.get("covariance_sh", 0.0),
-        "peak_gpu_memory_gib": None if peak is None else peak / 2**30,
-        "chamfer_before": outcome.report.get("learning", {}).get("chamfer_before"),
-        "chamfer_after": outcome.report.get("learning", {}).get("chamfer_after"),
-    }
-    print(
-        f"{label:40s} N={row['num_gaussians']:>9,} J={row['jacobian']:7s} total {total:7.2f}s "
-        f"(cold {results[0][0]:.2f}s) deform-stages {row['deformation_stages_s']:.3f}s "
-        + " ".join(f"{k}={v:.2f}" for k, v in outcome.timings.items())
-        + ("" if peak is None else f" peak {peak / 2**30:.2f} GiB")
-    )
-    return row
+    return results
 
 
 def main() -> None:
@@ -76,6 +109,10 @@ def main() -> None:
     ap.add_argument("--target-up", default=None)
     ap.add_argument("--source-up", default="y")
     ap.add_argument("--sampled", action="store_true", help="also time the paper's sampled Jacobian")
+    ap.add_argument(
+        "--torch-exact", action="store_true", help="also time the exact J in PyTorch (CAGEGS_NATIVE=0)"
+    )
+    ap.add_argument("--eager-learn", action="store_true", help="also time cage learning without CUDA graphs")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
@@ -90,7 +127,12 @@ def main() -> None:
         make_procedural_target_mesh().export(target)
     common = {"target": target, "target_up": args.target_up, "source_up": args.source_up}
     rows = []
-    jac_modes = ["exact", "sampled"] if args.sampled else ["exact"]
+    jac_modes = (
+        ["exact"]
+        + (["exact_eager_learn"] if args.eager_learn else [])
+        + (["exact_torch"] if args.torch_exact else [])
+        + (["sampled"] if args.sampled else [])
+    )
     if args.config is not None:
         for jac in jac_modes:
             rows.append(
@@ -120,12 +162,11 @@ def main() -> None:
                 )
             )
     for row in rows:
-        if row["jacobian"] == "sampled":
-            ref = next((r for r in rows if r["case"] == row["case"] and r["jacobian"] == "exact"), None)
-            if ref:
-                row["sampled_over_exact_deformation_time"] = row["deformation_stages_s"] / max(
-                    ref["deformation_stages_s"], 1e-9
-                )
+        ref = next((r for r in rows if r["case"] == row["case"] and r["jacobian"] == "exact"), None)
+        if ref and row["jacobian"] != "exact":
+            row[f"{row['jacobian']}_over_exact_deformation_time"] = row["deformation_stages_s"] / max(
+                ref["deformation_stages_s"], 1e-9
+            )
     info = machine_info(args.device)
     name = info.get("gpu", "cpu").replace(" ", "_") if args.device == "cuda" else "cpu"
     out = args.out or Path(__file__).parent / "results" / f"e2e_{name}.json"

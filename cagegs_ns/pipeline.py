@@ -468,6 +468,7 @@ def deform(cmd: DeformCommand) -> DeformOutcome:
             "losses": learned.losses,
             "outside_fraction_of_samples": learned.outside_fraction,
             "timings": learned.timings,
+            "cuda_graph": learned.cuda_graph,
         }
         CONSOLE.print(
             f"[bold]cage[/bold] learned: Chamfer (normalised frame) {learned.chamfer_before:.5f} → "

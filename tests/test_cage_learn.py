@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -479,3 +480,161 @@ def test_batches_drawn_up_front_follow_the_per_step_order():
     assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
     small, _ = _draw_batches(2, 10, 300, 64, g1, torch.device("cpu"))  # fewer points than a batch
     assert torch.equal(small[0], torch.arange(10))
+
+
+def _patch_covariances(n: int, seed: int, spread) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    rot = torch.linalg.qr(torch.randn(n, 3, 3, generator=g, dtype=torch.float64))[0]
+    pts = torch.randn(n, 16, 3, generator=g, dtype=torch.float64) * torch.tensor(spread, dtype=torch.float64)
+    pts = pts @ rot
+    c = pts - pts.mean(1, keepdim=True)
+    return c.transpose(1, 2) @ c / 16
+
+
+@pytest.mark.parametrize("spread", [(1.0, 1.0, 1.0), (1.0, 0.7, 1e-4), (1.0, 0.5, 1e-8), (1.0, 1.0, 1e-3)])
+def test_closed_form_smallest_eigenvector_matches_eigh(spread):
+    cov = _patch_covariances(3000, seed=1, spread=spread)
+    vals, vecs = torch.linalg.eigh(cov)
+    got = L.smallest_eigenvector_closed_form(cov)
+    assert torch.allclose(got.norm(dim=-1), torch.ones(3000, dtype=torch.float64), atol=1e-14)
+    residual = (cov @ got[..., None])[..., 0] - vals[:, :1] * got
+    assert (residual.norm(dim=-1) / vals[:, 2]).max() < 1e-12
+    # Where the smallest eigenvalue is isolated the vector is eigh's, up to sign.
+    isolated = (vals[:, 1] - vals[:, 0]) > 1e-3 * vals[:, 2]
+    assert isolated.float().mean() > 0.9
+    cos = (got * vecs[:, :, 0]).sum(-1).abs()[isolated]
+    assert (1.0 - cos).max() < 1e-12
+
+
+def test_closed_form_eigenvector_degenerate_cases():
+    eye = torch.eye(3, dtype=torch.float64)
+    line = torch.diag(torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64))  # double zero eigenvalue
+    got = L.smallest_eigenvector_closed_form(torch.stack([eye, torch.zeros(3, 3, dtype=torch.float64), line]))
+    assert torch.isfinite(got).all() and torch.allclose(got.norm(dim=-1), torch.ones(3, dtype=torch.float64))
+    assert abs(float(got[2, 2])) < 1e-12  # orthogonal to the line's direction
+
+
+def test_adjugate_step_is_the_solve_direction():
+    cov = _patch_covariances(500, seed=2, spread=(1.0, 0.6, 0.01))
+    n = torch.nn.functional.normalize(torch.randn(500, 3, dtype=torch.float64), dim=-1)
+    a = (L.adjugate_sym3(cov) @ n[..., None])[..., 0]
+    b = torch.linalg.solve(cov, n[..., None])[..., 0]
+    a, b = torch.nn.functional.normalize(a, dim=-1), torch.nn.functional.normalize(b, dim=-1)
+    assert (a - b).abs().max() < 1e-12
+
+
+def test_sync_free_losses_agree_with_the_solver_path(monkeypatch):
+    """The CUDA formulation of the shape losses (closed-form eigenvectors, adjugate inverse
+    iteration), run on the CPU, gives the same losses and gradients as the eigh/solve path."""
+    pts = _chair_points(600, seed=3)
+    patches = L.source_patches(pts, 16)
+    deformed = (
+        pts * torch.tensor([1.2, 0.9, 1.0], dtype=torch.float64) + 0.05 * torch.sin(3 * pts)
+    ).requires_grad_()
+    ref = [L.normal_loss(patches, deformed), L.point_to_surface_loss(patches, deformed)]
+    ref_grad = torch.autograd.grad(sum(ref), deformed)[0]
+    monkeypatch.setattr(L, "_sync_free", lambda t: True)
+    patches_sf = L.source_patches(pts, 16)
+    assert (patches_sf.normals * patches.normals).sum(-1).abs().min() > 1 - 1e-9
+    got = [L.normal_loss(patches_sf, deformed), L.point_to_surface_loss(patches_sf, deformed)]
+    grad = torch.autograd.grad(sum(got), deformed)[0]
+    for a, b in zip(got, ref, strict=True):
+        assert abs(float(a.detach()) - float(b.detach())) <= 1e-9 * abs(float(b.detach())) + 1e-15
+    assert (grad - ref_grad).abs().max() <= 1e-7 * ref_grad.abs().max()
+
+
+SYNCING_OPS = ("lift_fresh", "_local_scalar_dense", "nonzero", "eigh", "solve", "check_errors", "svd", "inv")
+"""Aten ops that copy host data to the device or read values back (or wait on a solver's flags)."""
+
+
+def test_training_steps_are_cuda_graph_safe(monkeypatch):
+    """A captured training step may not create tensors from host data (capture refuses the
+    copy) nor read values back (a sync). Every aten op of the network steps (frozen and not) and
+    of the refinement steps is recorded on the CPU, with the CUDA formulation of the losses;
+    the optimiser's own CPU path is exempt (on CUDA it runs capturable)."""
+    import traceback
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    import cagegs_ns.cage.learn as learn_mod
+
+    class Recorder(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.ops: list[str] = []
+            self.bad: list[str] = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = str(func)
+            self.ops.append(name)
+            if any(k in name for k in SYNCING_OPS):
+                stack = traceback.extract_stack()
+                if not any("torch/optim" in f.filename for f in stack):
+                    here = [
+                        f"{f.filename.split('/')[-1]}:{f.lineno}" for f in stack if "cagegs_ns" in f.filename
+                    ]
+                    self.bad.append(f"{name} at {' <- '.join(here[-3:])}")
+            return func(*args, **(kwargs or {}))
+
+    rec = Recorder()
+    calls = {"network": 0, "refine": 0}
+    original = learn_mod._Stepper.__call__
+
+    def recorded(self, values):
+        calls[self.name] += 1
+        with rec:
+            return original(self, values)
+
+    monkeypatch.setattr(learn_mod._Stepper, "__call__", recorded)
+    monkeypatch.setattr(L, "_sync_free", lambda t: True)
+    cfg = CageLearnConfig(
+        num_steps=4, refine_steps=2, warmup_fraction=0.5, batch_size=256, encoder_points=256
+    )
+    learn_cages(_chair_points(800), _blob(800), cfg, progress=False)
+    assert calls == {"network": 4, "refine": 2} and len(rec.ops) > 3000
+    assert rec.bad == [], rec.bad[:10]
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_graph_learning_matches_eager_steps():
+    src, tgt = _chair_points(4000).cuda(), _blob(4000).cuda()
+    cfg = dict(num_steps=60, refine_steps=40)
+    eager = learn_cages(src, tgt, CageLearnConfig(cuda_graph=False, **cfg), progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a failed capture fails the test
+        graphed = learn_cages(src, tgt, CageLearnConfig(cuda_graph=True, **cfg), progress=False)
+    assert graphed.cuda_graph and not eager.cuda_graph
+    assert len(graphed.losses) == len(eager.losses) == 100
+    # The same steps, but not bitwise: the captured Adam keeps its bias corrections on the device
+    # in float32, cuBLAS may pick other kernels under capture, and scatter-add gradients are not
+    # deterministic. Adam amplifies such round-off over a run (seen on an H200: cage vertices
+    # 1.4 % apart after 100 steps, same Chamfer to 0.3 %), so early steps are compared closely and
+    # the outcome loosely. Step 3 is the first replayed graph, step 12 the first unfrozen step.
+    for step in range(16):
+        a, b = graphed.losses[step]["total"], eager.losses[step]["total"]
+        assert abs(a - b) <= 1e-4 * abs(b), (step, a, b)
+    for a, b in ((graphed.cage_src, eager.cage_src), (graphed.cage_dst, eager.cage_dst)):
+        assert (a.verts - b.verts).abs().max() < 0.05 * b.verts.abs().max()
+    assert abs(graphed.chamfer_after - eager.chamfer_after) < 0.05 * eager.chamfer_after + 1e-6
+    assert graphed.losses[-1]["total"] < 0.5 * graphed.losses[0]["total"]
+
+
+def test_rate_schedule_reaches_every_step(device):
+    """Full batches (every point, every step) and the rate dropped to 0 at 70 % of each stage: the
+    losses stop changing exactly there. On CUDA the steps are replayed graphs, so this also shows
+    that the schedule reaches them (their rates are device tensors)."""
+    src, tgt = _chair_points(600).to(device), _blob(600).to(device)
+    cfg = CageLearnConfig(
+        num_steps=30,
+        refine_steps=20,
+        lr_decay_at=(0.7,),
+        lr_decay=0.0,
+        encoder_points=600,
+        ramp_shape_losses=False,
+    )
+    full = learn_cages(src, tgt, cfg, progress=False)
+    totals = [rec["total"] for rec in full.losses]
+    assert full.cuda_graph == (device.type == "cuda")
+    assert len(set(totals[10:21])) > 1 and len(set(totals[21:30])) == 1  # network stage: 21 = 0.7 * 30
+    assert len(set(totals[30:44])) > 1 and len(set(totals[44:50])) == 1  # refinement: 14 = 0.7 * 20

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
@@ -112,6 +113,11 @@ class CageLearnConfig:
     """Seed of the network initialisation and of the per-step subsets."""
     device: str | None = None
     """Torch device; None uses the device of the source points."""
+    cuda_graph: bool = True
+    """On CUDA, capture each stage's training step once as a CUDA graph and replay it for the
+    remaining steps (ours). An eager step launches a few thousand small kernels and is bound by
+    their launch cost; a replay launches them as one. The first ``GRAPH_WARMUP`` steps of each
+    stage run eagerly; a capture that fails falls back to eager steps with one warning."""
 
 
 @dataclass
@@ -131,6 +137,7 @@ class LearnedCages:
             (``normalised = (world - center) / scale``).
         outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
         config: the settings used, as a dict.
+        cuda_graph: True when every stage's steps were replayed CUDA graphs.
     """
 
     cage_src: Cage
@@ -145,6 +152,7 @@ class LearnedCages:
     target_scale: Tensor
     outside_fraction: float
     config: dict = field(default_factory=dict)
+    cuda_graph: bool = False
 
     def normalised_cages(self) -> tuple[Cage, Cage]:
         """Both cages in the learning frame of the source."""
@@ -223,6 +231,70 @@ class _LossLog:
         self.bar.update(
             self.task, completed=len(self.history), terms=" ".join(f"{k} {v:.3g}" for k, v in last.items())
         )
+
+
+GRAPH_WARMUP = 3
+"""Eager steps of a stage (on a side stream) before its step is captured as a CUDA graph."""
+
+
+class _Stepper:
+    """Runs one stage's training step, eagerly or as a replayed CUDA graph.
+
+    ``step_fn(inputs)`` does forward, backward and optimiser step on the static ``inputs`` (device
+    tensors that the caller's values are copied into) and returns a 1-D tensor of loss values.
+    On CUDA with ``use_graph``, the first ``GRAPH_WARMUP`` calls run eagerly on a side stream (as
+    capture needs: optimiser state and lazy library handles exist before it), the next one
+    captures the step and replays it, and every later call only copies its values in and replays.
+    """
+
+    def __init__(self, step_fn, inputs: dict[str, Tensor], zero_grad, use_graph: bool, name: str) -> None:
+        self.step_fn, self.inputs, self.zero_grad, self.name = step_fn, inputs, zero_grad, name
+        self.use_graph = use_graph
+        self.graph = None
+        self.out: Tensor | None = None
+        self.calls = 0
+        self.failed: str | None = None
+
+    def __call__(self, values: dict[str, Tensor | float]) -> Tensor:
+        for key, value in values.items():
+            if isinstance(value, Tensor):
+                self.inputs[key].copy_(value)
+            else:
+                self.inputs[key].fill_(value)
+        self.calls += 1
+        if self.graph is not None:
+            self.graph.replay()
+            return self.out.clone()
+        if not self.use_graph:
+            self.zero_grad()
+            return self.step_fn(self.inputs)
+        if self.calls <= GRAPH_WARMUP:
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                self.zero_grad()
+                out = self.step_fn(self.inputs)
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        try:
+            graph = torch.cuda.CUDAGraph()
+            self.zero_grad()
+            with torch.cuda.graph(graph):
+                self.out = self.step_fn(self.inputs)
+        except Exception as exc:  # capture refused: run this and every later step eagerly
+            self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+            warnings.warn(
+                f"cage learning ({self.name}): CUDA graph capture failed, running eager steps ({self.failed})",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.use_graph, self.out = False, None
+            torch.cuda.synchronize()
+            self.zero_grad()
+            return self.step_fn(self.inputs)
+        self.graph = graph
+        graph.replay()
+        return self.out.clone()
 
 
 class _SilentBar:
@@ -306,28 +378,62 @@ def _refine_deformed_cage(
     faces: Tensor,
     gen: torch.Generator,
     log: _LossLog,
-) -> Tensor:
-    """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame)."""
+    use_graph: bool = False,
+) -> tuple[Tensor, str | None]:
+    """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame).
+
+    Returns the refined cage and, where its CUDA graph could not be captured, why."""
     device = pool.device
     phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
     verts = torch.nn.Parameter(cage_dst.clone())
-    optim = torch.optim.Adam([verts], lr=cfg.refine_lr)
+    optim = _adam([{"params": [verts], "lr": cfg.refine_lr}], use_graph, device)
     batches_s, batches_t = _draw_batches(
         cfg.refine_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
     )
-    for step in range(cfg.refine_steps):
-        for g in optim.param_groups:  # the first stage's schedule
-            g["lr"] = cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps))
-        bi, ti = batches_s[step], batches_t[step]
+    if cfg.refine_steps <= 0:
+        return verts.detach(), None
+    inputs = {"bi": torch.zeros_like(batches_s[0]), "ti": torch.zeros_like(batches_t[0])}
+    names: list[str] = []
+
+    def step_fn(inp: dict[str, Tensor]) -> Tensor:
+        bi = inp["bi"]
         ns = None if pool_normals is None else pool_normals[bi]
-        terms = _loss_terms(cfg, pool[bi], tgt[ti], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns)
-        total = torch.stack([v.to(torch.float64) for v in terms.values()]).sum()
-        optim.zero_grad(set_to_none=True)
+        terms = _loss_terms(
+            cfg, pool[bi], tgt[inp["ti"]], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns
+        )
+        names[:] = list(terms)
+        values = torch.stack([v.to(torch.float64) for v in terms.values()])
+        total = values.sum()
         total.backward()
         optim.step()
-        log.add(terms, total)
+        return torch.cat([values, total[None]]).detach()
+
+    stepper = _Stepper(step_fn, inputs, lambda: optim.zero_grad(set_to_none=True), use_graph, "refine")
+    for step in range(cfg.refine_steps):
+        for g in optim.param_groups:  # the first stage's schedule
+            _set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
+        vals = stepper({"bi": batches_s[step], "ti": batches_t[step]})
+        log.add(dict(zip(names, vals[:-1], strict=True)), vals[-1])
     log.flush()
-    return verts.detach()
+    return verts.detach(), stepper.failed
+
+
+def _adam(groups: list[dict], use_graph: bool, device: torch.device) -> torch.optim.Adam:
+    """Adam; for a CUDA-graphed step capturable, with each group's learning rate a device tensor
+    (so that the schedule reaches the replayed step)."""
+    if not use_graph:
+        return torch.optim.Adam(groups)
+    optim = torch.optim.Adam(groups, capturable=True)
+    for g in optim.param_groups:
+        g["lr"] = torch.tensor(float(g["lr"]), device=device)
+    return optim
+
+
+def _set_lr(group: dict, value: float) -> None:
+    if isinstance(group["lr"], Tensor):
+        group["lr"].fill_(value)
+    else:
+        group["lr"] = value
 
 
 def learn_cages(
@@ -392,7 +498,8 @@ def learn_cages(
         },
     ]
     base_lrs = [g["lr"] for g in groups]
-    optim = torch.optim.Adam(groups)
+    use_graph = bool(cfg.cuda_graph) and device.type == "cuda"
+    optim = _adam(groups, use_graph, device)
     learn_source = cfg.source_cage_lr_factor > 0
     warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
 
@@ -416,6 +523,43 @@ def learn_cages(
     batches_s, batches_t = _draw_batches(
         cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
     )
+    inputs = {  # the step's inputs (a captured step reads them from these very tensors)
+        "bi": torch.zeros(min(cfg.batch_size, pool.shape[0]), dtype=torch.long, device=device),
+        "ti": torch.zeros(min(cfg.batch_size, tgt.shape[0]), dtype=torch.long, device=device),
+        "ramp": torch.zeros((), dtype=torch.float64, device=device),
+    }
+    names: dict[bool, list[str]] = {}
+
+    def network_step(frozen: bool):
+        def step(inp: dict[str, Tensor]) -> Tensor:
+            bi = inp["bi"]
+            xs, xt = pool[bi], tgt[inp["ti"]]
+            ns = None if pool_normals is None else pool_normals[bi]
+            cage_src, cage_dst = net(enc_src, enc_tgt)
+            if frozen and phi_pool is not None:
+                phi = phi_pool[bi]
+            else:
+                phi, _ = mean_value_coordinates(xs, cage_src, faces)
+            terms = _loss_terms(cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, inp["ramp"], ns)
+            names[frozen] = list(terms)
+            values = torch.stack([v.to(torch.float64) for v in terms.values()])
+            total = values.sum()
+            total.backward()
+            if cfg.grad_clip_value is not None:
+                torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
+            optim.step()
+            return torch.cat([values, total[None]]).detach()
+
+        return step
+
+    def zero_grad() -> None:
+        optim.zero_grad(set_to_none=True)
+
+    graph_failures: list[str] = []
+    steppers = {
+        frozen: _Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
+        for frozen in (True, False)
+    }
     with _progress_bar(progress) as bar:
         task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
         log = _LossLog(history, bar, task)
@@ -424,37 +568,25 @@ def learn_cages(
             decay = _lr_decay(cfg, frac)
             frozen = step < warmup_steps
             for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
-                g["lr"] = lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0)
-
-            bi, ti = batches_s[step], batches_t[step]
-            xs, xt = pool[bi], tgt[ti]
-            ns = None if pool_normals is None else pool_normals[bi]
-            cage_src, cage_dst = net(enc_src, enc_tgt)
-            if frozen and phi_pool is not None:
-                phi = phi_pool[bi]
-            else:
-                phi, _ = mean_value_coordinates(xs, cage_src, faces)
-
-            terms = _loss_terms(cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, frac, ns)
-            total = torch.stack([v.to(torch.float64) for v in terms.values()]).sum()
-
-            optim.zero_grad(set_to_none=True)
-            total.backward()
-            if cfg.grad_clip_value is not None:
-                torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
-            optim.step()
-
-            log.add(terms, total)
+                _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
+            if step == warmup_steps and True in steppers:
+                done = steppers.pop(True)  # frees the warm-up graph
+                graph_failures += [done.failed] if done.failed else []
+            vals = steppers[frozen]({"bi": batches_s[step], "ti": batches_t[step], "ramp": frac})
+            log.add(dict(zip(names[frozen], vals[:-1], strict=True)), vals[-1])
         log.flush()
+        graph_failures += [st.failed for st in steppers.values() if st.failed]
+        steppers.clear()
         with torch.no_grad():
             cage_src, cage_dst = net(enc_src, enc_tgt)
             cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
         t_network = time.perf_counter() - t1
         if cfg.refine_steps > 0:
             refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
-            cage_dst = _refine_deformed_cage(
-                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log
+            cage_dst, refine_failed = _refine_deformed_cage(
+                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph
             )
+            graph_failures += [refine_failed] if refine_failed else []
     t_learn = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -485,6 +617,7 @@ def learn_cages(
             "refine": t_learn - t_network,
             "per_step": t_network / max(1, cfg.num_steps),
         },
+        cuda_graph=use_graph and not graph_failures,
         source_center=s_center,
         source_scale=s_scale,
         target_center=t_center,

@@ -28,9 +28,14 @@ NEURALCAGE_KNN = 16
 """Neighbourhood size of NeuralCage's ``NormalLoss(nn_size=16)`` and ``LocalFeatureLoss(16)``."""
 
 
-def ramp_weight(weight: float, progress: float, start_fraction: float = 0.1) -> float:
-    """NeuralCage's ``linear_loss_weight``: ``start_fraction * weight`` at progress 0 → ``weight`` at 1."""
-    progress = min(max(progress, 0.0), 1.0)
+def ramp_weight(weight: float, progress: float | Tensor, start_fraction: float = 0.1) -> float | Tensor:
+    """NeuralCage's ``linear_loss_weight``: ``start_fraction * weight`` at progress 0 → ``weight`` at 1.
+
+    ``progress`` may be a 0-dim tensor (a CUDA-graphed step reads it from device memory)."""
+    if isinstance(progress, Tensor):
+        progress = progress.clamp(0.0, 1.0)
+    else:
+        progress = min(max(progress, 0.0), 1.0)
     return weight * (start_fraction + (1.0 - start_fraction) * progress)
 
 
@@ -104,6 +109,101 @@ def _patch_covariance(points: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
     return cov, center
 
 
+def smallest_eigenvector(cov: Tensor) -> Tensor:
+    """Unit eigenvectors [P, 3] of the smallest eigenvalues of symmetric [P, 3, 3] matrices.
+
+    CPU: ``torch.linalg.eigh``. CUDA: :func:`smallest_eigenvector_closed_form`, because the batched
+    ``eigh`` there loads cuSOLVER (seconds on a cold start) and waits on the device for its
+    convergence flags at every call, which also rules out capturing a training step as a CUDA
+    graph. The sign of the vector is arbitrary in both.
+    """
+    if _sync_free(cov):
+        return smallest_eigenvector_closed_form(cov)
+    return torch.linalg.eigh(cov)[1][:, :, 0]
+
+
+def _sync_free(t: Tensor) -> bool:
+    """Whether the sync-free 3x3 kernels run for ``t`` (CUDA; tests switch it on for the CPU)."""
+    return t.is_cuda
+
+
+def smallest_eigenvector_closed_form(cov: Tensor) -> Tensor:
+    """Smallest-eigenvalue unit eigenvectors of symmetric [P, 3, 3] matrices, branch-free.
+
+    The eigenvalue from the trigonometric solution of the characteristic cubic (Smith 1961), the
+    vector as the largest cross product of two rows of ``A - λI``. Where the smallest eigenvalue
+    is (numerically) double, the rows span a line and any vector orthogonal to it is returned;
+    where all three coincide, the x axis. Accurate to ~eps·|A| / (λ1 - λ0) in angle.
+    """
+    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    tiny = torch.finfo(cov.dtype).tiny
+    eps = torch.finfo(cov.dtype).eps
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    p = torch.sqrt(((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0).clamp(min=0.0))
+    p_safe = p.clamp(min=tiny)
+    det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    r = (det_b / (2.0 * p_safe**3)).clamp(-1.0, 1.0)
+    phi = torch.acos(r) / 3.0
+    lam = q + 2.0 * p * torch.cos(phi + 2.0 * torch.pi / 3.0)
+    rows = torch.stack(
+        [
+            torch.stack([a00 - lam, a01, a02], -1),
+            torch.stack([a01, a11 - lam, a12], -1),
+            torch.stack([a02, a12, a22 - lam], -1),
+        ],
+        1,
+    )  # [P, 3 rows, 3]
+    crosses = torch.stack(
+        [
+            torch.linalg.cross(rows[:, 0], rows[:, 1], dim=-1),
+            torch.linalg.cross(rows[:, 0], rows[:, 2], dim=-1),
+            torch.linalg.cross(rows[:, 1], rows[:, 2], dim=-1),
+        ],
+        1,
+    )  # [P, 3, 3]
+    cross_norm = crosses.norm(dim=-1)  # [P, 3]
+    best = cross_norm.argmax(1)
+    vec = torch.gather(crosses, 1, best[:, None, None].expand(-1, 1, 3))[:, 0]
+    vec_norm = torch.gather(cross_norm, 1, best[:, None])[:, 0]
+    # Double smallest eigenvalue: the rows span the line of the largest one's eigenvector.
+    row_norm = rows.norm(dim=-1)
+    big = torch.gather(rows, 1, row_norm.argmax(1)[:, None, None].expand(-1, 1, 3))[:, 0]
+    big_norm = row_norm.amax(1)
+    axis = (big.abs().argmin(1)[:, None] == torch.arange(3, device=cov.device)).to(cov.dtype)
+    ortho = torch.linalg.cross(big, axis, dim=-1)
+    scale = (p * p).clamp(min=tiny)
+    use_cross = vec_norm > 1e3 * eps * scale
+    vec = torch.where(use_cross[:, None], vec, ortho)
+    vec_norm = torch.where(use_cross, vec_norm, ortho.norm(dim=-1))
+    ex = torch.zeros_like(vec)
+    ex[:, 0].fill_(1.0)
+    ok = (vec_norm > tiny) & (big_norm > eps * (q.abs() + p) + tiny)
+    return torch.where(ok[:, None], vec / vec_norm.clamp(min=tiny)[:, None], ex)
+
+
+def adjugate_sym3(m: Tensor) -> Tensor:
+    """Adjugate [P, 3, 3] of symmetric [P, 3, 3] matrices (``det(m) · m^-1``), differentiable."""
+    a00, a11, a22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    a01, a02, a12 = m[:, 0, 1], m[:, 0, 2], m[:, 1, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    return torch.stack(
+        [
+            torch.stack([c00, c01, c02], -1),
+            torch.stack([c01, c11, c12], -1),
+            torch.stack([c02, c12, c22], -1),
+        ],
+        1,
+    )
+
+
 def source_patches(points: Tensor, k: int = NEURALCAGE_KNN) -> LocalPatches:
     """kNN patches and PCA normals of source samples (no gradient).
 
@@ -115,8 +215,7 @@ def source_patches(points: Tensor, k: int = NEURALCAGE_KNN) -> LocalPatches:
         k = min(k, points.shape[0])
         idx = knn_indices(points, points, k)
         cov, center = _patch_covariance(points.to(torch.float64), idx)
-        _, vecs = torch.linalg.eigh(cov)
-        normals = vecs[:, :, 0]
+        normals = smallest_eigenvector(cov)
         offsets = ((points.to(torch.float64) - center) * normals).sum(-1)
     return LocalPatches(idx=idx, normals=normals, offsets=offsets)
 
@@ -124,19 +223,23 @@ def source_patches(points: Tensor, k: int = NEURALCAGE_KNN) -> LocalPatches:
 def _pca_normals(cov: Tensor, iterations: int = 2) -> Tensor:
     """Unit smallest-eigenvalue eigenvectors of [P, 3, 3] covariances, differentiable.
 
-    The value comes from ``eigh`` (no gradient); ``iterations`` differentiable inverse-iteration
-    steps from it carry the gradient. Unlike the eigenvector gradient of ``eigh`` this stays
-    finite where the two largest eigenvalues coincide (a disc-shaped patch); where the patch is
-    flat (smallest eigenvalue well below the others, the case where a normal means something) it
-    matches the exact eigenvector derivative to O((lambda_0 / lambda_1)^iterations).
+    The value comes from :func:`smallest_eigenvector` (no gradient); ``iterations``
+    differentiable inverse-iteration steps from it carry the gradient. Unlike the eigenvector
+    gradient of ``eigh`` this stays finite where the two largest eigenvalues coincide (a
+    disc-shaped patch); where the patch is flat (smallest eigenvalue well below the others, the
+    case where a normal means something) it matches the exact eigenvector derivative to
+    O((lambda_0 / lambda_1)^iterations).
     """
     with torch.no_grad():
-        n = torch.linalg.eigh(cov.detach())[1][:, :, 0]
+        n = smallest_eigenvector(cov.detach())
     trace = cov.diagonal(dim1=1, dim2=2).sum(-1)
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
     reg = cov + (1e-9 * trace + 1e-30)[:, None, None] * eye
     for _ in range(iterations):
-        n = torch.linalg.solve(reg, n[..., None])[..., 0]
+        if _sync_free(cov):  # the direction of reg^-1 n, without the solver's sync (det reg > 0)
+            n = (adjugate_sym3(reg) @ n[..., None])[..., 0]
+        else:
+            n = torch.linalg.solve(reg, n[..., None])[..., 0]
         n = n / n.norm(dim=-1, keepdim=True).clamp(min=1e-300)
     return n
 
@@ -174,7 +277,7 @@ def point_to_surface_loss(patches: LocalPatches, deformed: Tensor, bend_weight: 
     """
     cov, center = _patch_covariance(deformed, patches.idx)
     with torch.no_grad():
-        n_def = torch.linalg.eigh(cov.detach())[1][:, :, 0]
+        n_def = smallest_eigenvector(cov.detach())
     d_def = ((deformed - center) * n_def).sum(-1).abs()
     d_src = patches.offsets.to(deformed.dtype).abs()
     return (d_src - d_def).square().mean() + bend_weight * torch.relu(d_def - d_src).square().mean()

@@ -134,8 +134,9 @@ def mvc_unnormalised(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tens
     w_face_t = torch.stack(w_face, -1)  # [P, F, 3]
 
     # Scatter face-corner weights onto vertices with a one-hot matmul (AD-friendly, no scatter).
-    incidence = torch.zeros(faces.numel(), num_v, dtype=dtype, device=device)
-    incidence[torch.arange(faces.numel(), device=device), faces.reshape(-1)] = 1.0
+    # Built by comparison, not by an indexed write of a Python scalar (a host-to-device copy that
+    # CUDA-graph capture refuses).
+    incidence = (faces.reshape(-1)[:, None] == torch.arange(num_v, device=device)[None, :]).to(dtype)
     w = w_face_t.reshape(num_p, -1) @ incidence  # [P, V]
 
     # Face snapping: barycentric weights on the first face the point lies on, from the

@@ -6,13 +6,15 @@
 #
 # Order, chosen so the timings run on a quiet GPU:
 #   1. wheels + gsplat build or the carried prebuilt extension (e2e.sh); the procedural benchmarks
-#      (end to end 200k / 1M, slider; BENCH_DEFORM=1 and SCALE=N add stages and 10M) on a quiet GPU,
+#      (fused-kernel build, end to end 200k / 1M, slider, deformation stages; NO_BENCH_DEFORM=1
+#      drops the stages, SCALE=N adds 10M) on a quiet GPU,
 #   2. e2e.sh (lego: train → deform → render grids) beside fidelity.sh (truck: train → deform → eval)
 #      and the CUDA-marked tests (pytest -m cuda),
 #   3. the benchmarks that need the trained lego (end to end on it, silhouette fit).
-# Knobs: ITERS (lego, 3000), FID_ITERS (3000), NO_FID (skip fidelity), QUICK (e2e: ours and
+# Knobs: ITERS (lego, 3000), FID_ITERS (3000), NO_FID (skip fidelity), NO_LEGO (skip 2.'s lego; then
+# also set NO_REAL), NO_SLIDER (skip the slider benchmark), QUICK (e2e: ours and
 # position-only only), SLIDER_ONLY (of the procedural benchmarks), E2E_SAMPLED ("" drops the paper's
-# J from the procedural end to end), NO_REAL (skip 3.), NO_PYTEST, BENCH_DEFORM,
+# J from the procedural end to end), NO_REAL (skip 3.), NO_PYTEST, NO_BENCH_DEFORM,
 # SCALE, POLL (540).
 cd "$(dirname "$0")/../.."
 J=/tmp/gpu_out
@@ -24,7 +26,7 @@ if [ ! -f /tmp/all.started ]; then
     STOP_AFTER_GSPLAT=1 bash scripts/gpu/e2e.sh > $J/gsplat.txt 2>&1
     [ -f /tmp/stage_gsplat.done ] || { echo 'no gsplat' > /tmp/all.finished; exit 1; }
     BENCH_PART=procedural bash scripts/gpu/e2e.sh > $J/bench_proc.txt 2>&1
-    SKIP_BENCH=1 ITERS=\${ITERS:-3000} bash scripts/gpu/e2e.sh > $J/e2e_run.txt 2>&1 &
+    [ -z \"\$NO_LEGO\" ] && SKIP_BENCH=1 ITERS=\${ITERS:-3000} bash scripts/gpu/e2e.sh > $J/e2e_run.txt 2>&1 &
     [ -z \"\$NO_FID\" ] && ITERS=\${FID_ITERS:-3000} bash scripts/gpu/fidelity.sh > $J/fid_run.txt 2>&1 &
     [ -z \"\$NO_PYTEST\" ] && python3 -m pytest -q -p no:cacheprovider -m cuda tests > $J/pytest_cuda.txt 2>&1 &
     wait

@@ -46,10 +46,17 @@ fi
 # Benchmarks that need no trained run (BENCH_PART=procedural runs only these, on a quiet GPU).
 bench_procedural() {
   [ -f /tmp/stage_bench_proc.done ] && return 0
-  [ -z "$SLIDER_ONLY" ] && python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 ${E2E_SAMPLED---sampled} \
-    --out $RES/e2e_procedural_cuda.json 2>&1 | tail -6 | tee -a $LOG
-  python3 benchmarks/bench_slider.py --device cuda --out $RES/slider_cuda.json 2>&1 | tail -7 | tee -a $LOG
-  [ -n "$BENCH_DEFORM" ] && python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact sampled \
+  # The fused MVC-Jacobian kernel: its nvcc build (time, registers) from an empty cache.
+  nvcc -O3 -std=c++14 -gencode=arch=compute_90,code=sm_90 -Xptxas -v -c cagegs_ns/ops/csrc/mvc_jacobian.cu \
+    -o /tmp/mvcj.o 2>&1 | grep -i "registers\|spill" | head -4 | tee -a $LOG
+  python3 -c "
+import time, torch; from cagegs_ns.ops import native
+t = time.perf_counter(); native.load('cuda'); print(f'native kernel built and loaded in {time.perf_counter() - t:.2f} s')
+" 2>&1 | tail -3 | tee -a $LOG
+  [ -z "$SLIDER_ONLY" ] && python3 benchmarks/bench_e2e.py --device cuda --n 200000 1000000 ${E2E_SAMPLED---sampled} --torch-exact --eager-learn \
+    --out $RES/e2e_procedural_cuda.json 2>&1 | tail -8 | tee -a $LOG
+  [ -z "$NO_SLIDER" ] && python3 benchmarks/bench_slider.py --device cuda --out $RES/slider_cuda.json 2>&1 | tail -7 | tee -a $LOG
+  [ -z "$NO_BENCH_DEFORM" ] && python3 benchmarks/bench_deform.py --device cuda --sizes 200000 1000000 --schemes exact exact_torch sampled \
     --out $RES/deform_cuda.json 2>&1 | tail -12 | tee -a $LOG
   [ -n "$SCALE" ] && python3 benchmarks/bench_scale.py --device cuda --n $SCALE --out $RES/scale_${SCALE}_cuda.json 2>&1 | tail -6 | tee -a $LOG
   touch /tmp/stage_bench_proc.done
