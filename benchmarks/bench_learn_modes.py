@@ -1,13 +1,18 @@
-"""Cage learning on one GPU in three step modes, in one process: CUDA graphs, eager, eager with eigh.
+"""Cage learning on one GPU in three step modes, in one process: CUDA graphs and two eager variants.
 
 The problem is the end-to-end one of ``bench_e2e.py``: 30,000 opacity-weighted samples of the
 package's procedural splat against 30,000 samples of its procedural target mesh, default
 ``CageLearnConfig`` (300 network steps + 200 refinement steps). Modes:
 
-    graph         the default on CUDA: each stage's step captured once as a CUDA graph and replayed
-    eager         the same steps launched op by op (``cuda_graph=False``), sync-free 3x3 kernels
-    eager_eigh    eager, with ``torch.linalg.eigh`` / ``solve`` for the patch normals (what the CPU
-                  runs; on CUDA they load cuSOLVER and wait on its flags at every call)
+    graph            the default on CUDA: each stage's step captured once as a CUDA graph and
+                     replayed, with the sync-free 3x3 kernels capture needs (closed-form
+                     eigenvectors, adjugate inverse iteration)
+    eager            the same steps launched op by op (``cuda_graph=False``), with
+                     ``torch.linalg.eigh`` / ``solve`` for the patch normals
+    eager_sync_free  eager, with the sync-free 3x3 kernels
+
+(The committed H100 result of 2026-12-13 was run before eager steps switched back to the solvers:
+there its "eager" row is today's ``eager_sync_free`` and its "eager_eigh" row today's ``eager``.)
 
 A first untimed run warms up the process (CUDA kernels, cuBLAS). Each mode then runs ``--repeats``
 times; the median is reported with the Chamfer distance after learning (normalised frame).
@@ -48,8 +53,8 @@ def _run(src, tgt, mode: str) -> dict:
     from cagegs_ns.cage.learn import CageLearnConfig, learn_cages
 
     original = L._sync_free
-    if mode == "eager_eigh":
-        L._sync_free = lambda t: False
+    if mode == "eager_sync_free":
+        L._sync_free = lambda t: t.is_cuda
     try:
         if src.is_cuda:
             torch.cuda.synchronize()
@@ -73,7 +78,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--modes", nargs="+", default=["graph", "eager", "eager_eigh"])
+    ap.add_argument("--modes", nargs="+", default=["graph", "eager", "eager_sync_free"])
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     device = torch.device(args.device)

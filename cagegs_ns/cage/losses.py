@@ -12,6 +12,9 @@ linearly from a tenth of their weight to the full weight over training
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+from contextvars import ContextVar
 from dataclasses import dataclass
 
 import torch
@@ -112,9 +115,9 @@ def _patch_covariance(points: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
 def smallest_eigenvector(cov: Tensor) -> Tensor:
     """Unit eigenvectors [P, 3] of the smallest eigenvalues of symmetric [P, 3, 3] matrices.
 
-    CPU: ``torch.linalg.eigh``. CUDA: :func:`smallest_eigenvector_closed_form`, because the batched
-    ``eigh`` there loads cuSOLVER (seconds on a cold start) and waits on the device for its
-    convergence flags at every call, which also rules out capturing a training step as a CUDA
+    ``torch.linalg.eigh``, or on CUDA within :func:`sync_free_3x3`
+    :func:`smallest_eigenvector_closed_form`: the batched ``eigh`` there waits on the device for
+    its convergence flags at every call, which rules out capturing a training step as a CUDA
     graph. The sign of the vector is arbitrary in both.
     """
     if _sync_free(cov):
@@ -122,9 +125,26 @@ def smallest_eigenvector(cov: Tensor) -> Tensor:
     return torch.linalg.eigh(cov)[1][:, :, 0]
 
 
+_SYNC_FREE: ContextVar[bool] = ContextVar("cagegs_sync_free_3x3", default=False)
+
+
+@contextlib.contextmanager
+def sync_free_3x3(enabled: bool = True) -> Iterator[None]:
+    """Within the block, CUDA tensors take the sync-free 3x3 kernels (closed-form eigenvectors,
+    adjugate inverse iteration) instead of ``eigh`` / ``solve``. Cage learning turns this on
+    when it captures its steps as CUDA graphs; eager CUDA steps are faster with the solvers
+    (H100, 500 steps: 8.7 s against 11.0 s), a replayed graph with these kernels takes 2.2 s."""
+    token = _SYNC_FREE.set(enabled)
+    try:
+        yield
+    finally:
+        _SYNC_FREE.reset(token)
+
+
 def _sync_free(t: Tensor) -> bool:
-    """Whether the sync-free 3x3 kernels run for ``t`` (CUDA; tests switch it on for the CPU)."""
-    return t.is_cuda
+    """Whether the sync-free 3x3 kernels run for ``t`` (see :func:`sync_free_3x3`; tests switch it
+    on for the CPU)."""
+    return t.is_cuda and _SYNC_FREE.get()
 
 
 def smallest_eigenvector_closed_form(cov: Tensor) -> Tensor:
