@@ -156,7 +156,7 @@ def _build(key: str) -> ctypes.CDLL:
         fn.argtypes = _ARGTYPES + [ctypes.c_int]
     else:
         fn = lib.cagegs_mvc_jacobian_cuda
-        fn.argtypes = _ARGTYPES + [ctypes.c_void_p]
+        fn.argtypes = _ARGTYPES + [ctypes.c_void_p, ctypes.c_int]
     fn.restype = ctypes.c_int
     return lib
 
@@ -229,7 +229,7 @@ def map_and_jacobian(
     if device.type == "cuda":
         with torch.cuda.device(device):
             stream = torch.cuda.current_stream(device).cuda_stream
-            code = lib.cagegs_mvc_jacobian_cuda(*args, ctypes.c_void_p(stream))
+            code = lib.cagegs_mvc_jacobian_cuda(*args, ctypes.c_void_p(stream), device.index or 0)
         if code != 0:
             raise RuntimeError(f"fused MVC-Jacobian kernel launch failed (cudaError {code})")
     else:

@@ -178,8 +178,11 @@ __global__ void mvc_jacobian_kernel(const double* __restrict__ points, int64_t n
 extern "C" int cagegs_mvc_jacobian_cuda(const double* points, int64_t num_p, const double* verts,
                                         const double* disp, int64_t num_v, const int64_t* faces,
                                         int64_t num_f, double scale, double* mapped, double* jac,
-                                        double* wsum, uint8_t* flag, void* stream) {
+                                        double* wsum, uint8_t* flag, void* stream, int device) {
   if (num_p <= 0) return 0;
+  // This library's CUDA runtime keeps its own current device: make it the tensors' one.
+  const cudaError_t set = cudaSetDevice(device);
+  if (set != cudaSuccess) return (int)set;
   const int threads = 128;
   const int64_t blocks = (num_p + threads - 1) / threads;
   mvc_jacobian_kernel<<<(unsigned)blocks, threads, 0, (cudaStream_t)stream>>>(
