@@ -209,22 +209,22 @@ class _LossLog:
 
     def __init__(self, history: list[dict[str, float]], bar, task, extra: dict[str, float] | None = None):
         self.history, self.bar, self.task, self.extra = history, bar, task, extra or {}
-        self.pending: list[dict[str, Tensor]] = []
+        self.pending: list[tuple[list[str], Tensor]] = []
 
-    def add(self, terms: dict[str, Tensor], total: Tensor) -> None:
-        self.pending.append({**{k: v.detach() for k, v in terms.items()}, "total": total.detach()})
+    def add(self, names: list[str], values: Tensor) -> None:
+        """One step: the loss terms ``names`` and a 1-D tensor of their values with the total last."""
+        self.pending.append((names, values))
         if len(self.pending) >= LOG_EVERY:
             self.flush()
 
     def flush(self) -> None:
         if not self.pending:
             return
-        keys = [list(rec) for rec in self.pending]
-        flat = torch.stack([v.to(torch.float64) for rec in self.pending for v in rec.values()]).tolist()
+        flat = torch.cat([values for _, values in self.pending]).tolist()
         i = 0
-        for names in keys:
-            record = dict(zip(names, flat[i : i + len(names)], strict=True))
-            i += len(names)
+        for names, values in self.pending:
+            record = dict(zip([*names, "total"], flat[i : i + values.numel()], strict=True))
+            i += values.numel()
             record.update(self.extra)
             self.history.append(record)
         self.pending = []
@@ -255,6 +255,11 @@ class _Stepper:
         self.out: Tensor | None = None
         self.calls = 0
         self.failed: str | None = None
+        self.replayed = False
+
+    def release(self) -> None:
+        """Frees the captured graph and its memory (the stage is over)."""
+        self.graph, self.out = None, None
 
     def __call__(self, values: dict[str, Tensor | float]) -> Tensor:
         for key, value in values.items():
@@ -293,7 +298,7 @@ class _Stepper:
             torch.cuda.synchronize()
             self.zero_grad()
             return self.step_fn(self.inputs)
-        self.graph = graph
+        self.graph, self.replayed = graph, True
         graph.replay()
         return self.out.clone()
 
@@ -380,11 +385,10 @@ def _refine_deformed_cage(
     gen: torch.Generator,
     log: _LossLog,
     use_graph: bool = False,
-) -> tuple[Tensor, str | None, bool]:
+) -> tuple[Tensor, _Stepper | None]:
     """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame).
 
-    Returns the refined cage, why its CUDA graph could not be captured (or None) and whether its
-    steps were replayed from a graph."""
+    Returns the refined cage and the stage's stepper (None without steps), released."""
     device = pool.device
     phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
     verts = torch.nn.Parameter(cage_dst.clone())
@@ -393,7 +397,7 @@ def _refine_deformed_cage(
         cfg.refine_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
     )
     if cfg.refine_steps <= 0:
-        return verts.detach(), None, False
+        return verts.detach(), None
     inputs = {"bi": torch.zeros_like(batches_s[0]), "ti": torch.zeros_like(batches_t[0])}
     names: list[str] = []
 
@@ -414,10 +418,10 @@ def _refine_deformed_cage(
     for step in range(cfg.refine_steps):
         for g in optim.param_groups:  # the first stage's schedule
             _set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
-        vals = stepper({"bi": batches_s[step], "ti": batches_t[step]})
-        log.add(dict(zip(names, vals[:-1], strict=True)), vals[-1])
+        log.add(names, stepper({"bi": batches_s[step], "ti": batches_t[step]}))
     log.flush()
-    return verts.detach(), stepper.failed, stepper.graph is not None
+    stepper.release()
+    return verts.detach(), stepper
 
 
 def _adam(groups: list[dict], use_graph: bool, device: torch.device) -> torch.optim.Adam:
@@ -557,8 +561,7 @@ def learn_cages(
     def zero_grad() -> None:
         optim.zero_grad(set_to_none=True)
 
-    graph_failures: list[str] = []
-    graphs_replayed = 0
+    stages: list[_Stepper] = []  # every stage's stepper, for the report
     steppers = {
         frozen: _Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
         for frozen in (True, False)
@@ -573,26 +576,23 @@ def learn_cages(
             for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
                 _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
             if step == warmup_steps and True in steppers:
-                done = steppers.pop(True)  # frees the warm-up graph
-                graph_failures += [done.failed] if done.failed else []
-                graphs_replayed += done.graph is not None
+                steppers[True].release()  # frees the warm-up graph
             vals = steppers[frozen]({"bi": batches_s[step], "ti": batches_t[step], "ramp": frac})
-            log.add(dict(zip(names[frozen], vals[:-1], strict=True)), vals[-1])
+            log.add(names[frozen], vals)
         log.flush()
-        graph_failures += [st.failed for st in steppers.values() if st.failed]
-        graphs_replayed += sum(st.graph is not None for st in steppers.values())
-        steppers.clear()
+        for stepper in steppers.values():
+            stepper.release()
+            stages.append(stepper)
         with torch.no_grad():
             cage_src, cage_dst = net(enc_src, enc_tgt)
             cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
         t_network = time.perf_counter() - t1
         if cfg.refine_steps > 0:
             refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
-            cage_dst, refine_failed, refine_graph = _refine_deformed_cage(
+            cage_dst, refine_stepper = _refine_deformed_cage(
                 cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph
             )
-            graph_failures += [refine_failed] if refine_failed else []
-            graphs_replayed += refine_graph
+            stages += [refine_stepper] if refine_stepper is not None else []
     t_learn = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -623,7 +623,7 @@ def learn_cages(
             "refine": t_learn - t_network,
             "per_step": t_network / max(1, cfg.num_steps),
         },
-        cuda_graph=graphs_replayed > 0 and not graph_failures,
+        cuda_graph=any(st.replayed for st in stages) and not any(st.failed for st in stages),
         source_center=s_center,
         source_scale=s_scale,
         target_center=t_center,

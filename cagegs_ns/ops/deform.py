@@ -33,6 +33,7 @@ from cagegs_ns.ops.covariance import (
     update_covariance,
     update_covariance_fast,
 )
+from cagegs_ns.ops.jacobian import BACKENDS as JACOBIAN_BACKENDS
 from cagegs_ns.ops.jacobian import Progress, exact_jacobian, sampled_jacobian
 from cagegs_ns.ops.mvc import chunk_slices, default_chunk_elements, mvc_unnormalised
 from cagegs_ns.ops.sh import NUM_DIRECTIONS, NUM_DIRECTIONS_FAST, rotate_sh
@@ -51,7 +52,7 @@ _CHOICES = {
     "covariance": ("jacobian", "keep"),
     "outside": ("deform", "keep"),
     "mode": ("cage", "bbox"),
-    "jacobian_backend": ("auto", "native", "torch"),
+    "jacobian_backend": JACOBIAN_BACKENDS,
 }
 
 

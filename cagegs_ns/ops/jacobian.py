@@ -57,6 +57,7 @@ NATIVE_CHUNK_POINTS = {"cpu": 65_536, "cuda": 4_194_304}
 reports: the kernel holds nothing per point-face pair)."""
 
 BACKENDS = ("auto", "native", "torch")
+"""Values of ``exact_jacobian(backend=...)`` (and of ``DeformSettings.jacobian_backend``)."""
 
 
 def _check_inputs(points: Tensor, verts_src: Tensor, verts_dst: Tensor, faces: Tensor) -> None:
