@@ -5,6 +5,9 @@ reader never sees half a file. A run directory is assembled in a hidden temporar
 final place (`.<name>.tmp-XXXX`) and renamed into place at the end; on any exception the temporary
 folder, and the parent folders this module created for it, are removed, so a failed write leaves
 nothing behind.
+
+What is written gets the permissions a plain `open` or `mkdir` would give under the process's umask
+(a file that is replaced keeps its mode), not the private 0600/0700 of temporary files.
 """
 
 from __future__ import annotations
@@ -16,6 +19,28 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where the system allows (Linux /proc)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: read by setting and restoring it
+    os.umask(mask)
+    return mask
+
+
+def _mode_for(final: Path, default: int) -> int:
+    """Mode a new file (default 0o666) or folder (0o777) gets under the umask; an existing one keeps its mode."""
+    try:
+        return final.stat().st_mode & 0o7777
+    except OSError:
+        return default & ~current_umask()
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -53,6 +78,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tmp_name)
     try:
         yield tmp
+        os.chmod(tmp, _mode_for(final, 0o666))
         os.replace(tmp, final)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -129,6 +155,7 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
     try:
+        os.chmod(tmp, 0o777 & ~current_umask())
         yield tmp
         if final.exists():
             raise ValueError(f"output directory {final} appeared while writing; refusing to overwrite it")
