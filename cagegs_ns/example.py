@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from cagegs_ns.offline_weights import ALEXNET_FILE, ensure_offline_alexnet
+from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import GAUSS_PARAM_NAMES, Splats
 
 logger = logging.getLogger(__name__)
@@ -79,58 +80,6 @@ class ChairShape:
 
 TARGET_SHAPE = ChairShape(seat_width=1.05, leg_height=0.55, back_height=1.4)
 """The default target: taller back, longer legs, wider seat."""
-
-
-def _rotmat_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """[N, 3, 3] rotation matrices -> [N, 4] unit quaternions wxyz (Shepperd's method)."""
-    m00, m11, m22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([tr, m00, m11, m22], axis=1)
-    k = np.argmax(cand, axis=1)
-    q = np.empty((len(r), 4))
-    s = np.sqrt(np.maximum(1.0 + 2.0 * cand[np.arange(len(r)), k] - tr, 1e-12)) * 2.0  # 4 * |largest|
-    i0 = k == 0
-    q[i0] = np.stack(
-        [
-            s[i0] / 4,
-            (r[i0, 2, 1] - r[i0, 1, 2]) / s[i0],
-            (r[i0, 0, 2] - r[i0, 2, 0]) / s[i0],
-            (r[i0, 1, 0] - r[i0, 0, 1]) / s[i0],
-        ],
-        axis=1,
-    )
-    i1 = k == 1
-    q[i1] = np.stack(
-        [
-            (r[i1, 2, 1] - r[i1, 1, 2]) / s[i1],
-            s[i1] / 4,
-            (r[i1, 0, 1] + r[i1, 1, 0]) / s[i1],
-            (r[i1, 0, 2] + r[i1, 2, 0]) / s[i1],
-        ],
-        axis=1,
-    )
-    i2 = k == 2
-    q[i2] = np.stack(
-        [
-            (r[i2, 0, 2] - r[i2, 2, 0]) / s[i2],
-            (r[i2, 0, 1] + r[i2, 1, 0]) / s[i2],
-            s[i2] / 4,
-            (r[i2, 1, 2] + r[i2, 2, 1]) / s[i2],
-        ],
-        axis=1,
-    )
-    i3 = k == 3
-    q[i3] = np.stack(
-        [
-            (r[i3, 1, 0] - r[i3, 0, 1]) / s[i3],
-            (r[i3, 0, 2] + r[i3, 2, 0]) / s[i3],
-            (r[i3, 1, 2] + r[i3, 2, 1]) / s[i3],
-            s[i3] / 4,
-        ],
-        axis=1,
-    )
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
 
 
 def _sample_box_surfaces(
@@ -220,7 +169,7 @@ def make_procedural_splats(
 
     return Splats(
         means=t(pts),
-        quats=t(_rotmat_to_quat_wxyz(rot)),
+        quats=rotmat_to_quat(torch.from_numpy(rot)).float(),
         scales=t(scales),
         opacities=t(np.log(opacity / (1 - opacity))),
         features_dc=t((rgb - 0.5) / SH_C0),

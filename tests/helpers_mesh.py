@@ -7,51 +7,8 @@ import math
 import numpy as np
 import torch
 
+from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import Splats
-
-
-def _quat_wxyz_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """[N, 3, 3] proper rotations → [N, 4] unit quaternions (wxyz), Shepperd's method."""
-    m = rot
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack(
-        [
-            np.stack([1 + tr, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], 1),
-            np.stack(
-                [
-                    m[:, 2, 1] - m[:, 1, 2],
-                    1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                    m[:, 0, 1] + m[:, 1, 0],
-                    m[:, 0, 2] + m[:, 2, 0],
-                ],
-                1,
-            ),
-            np.stack(
-                [
-                    m[:, 0, 2] - m[:, 2, 0],
-                    m[:, 0, 1] + m[:, 1, 0],
-                    1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                    m[:, 1, 2] + m[:, 2, 1],
-                ],
-                1,
-            ),
-            np.stack(
-                [
-                    m[:, 1, 0] - m[:, 0, 1],
-                    m[:, 0, 2] + m[:, 2, 0],
-                    m[:, 1, 2] + m[:, 2, 1],
-                    1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
-                ],
-                1,
-            ),
-        ],
-        1,
-    )  # [N, 4 candidates, 4]
-    diag = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], 1)
-    best = np.argmax(diag, 1)
-    q = cand[np.arange(len(m)), best]
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return q * np.where(q[:, :1] < 0, -1.0, 1.0)  # w >= 0
 
 
 def mesh_to_splats(
@@ -96,7 +53,7 @@ def mesh_to_splats(
     x_axis = longest / np.clip(np.linalg.norm(longest, axis=1, keepdims=True), 1e-300, None)
     y_axis = np.cross(normal, x_axis)
     rot = np.stack([x_axis, y_axis, normal], 2)  # columns are the Gaussian's axes
-    quats = _quat_wxyz_from_matrix(rot)
+    quats = rotmat_to_quat(torch.from_numpy(rot)).numpy()
 
     spacing = math.sqrt(max(float(mesh.area), 1e-300) / num)
     scales = np.log(np.tile([spacing, spacing, thickness * spacing], (num, 1)))

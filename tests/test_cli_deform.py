@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 import tyro
+from _reference import covariance as _cov
+from _reference import sh_bands_1_3 as _sh_deg1_3
 
 from cagegs_ns.cli._common import run_cli
 from cagegs_ns.cli.deform import DeformCommand
@@ -25,47 +27,6 @@ REPO = Path(__file__).resolve().parents[1]
 # ---------------------------------------------------------------------------------------------
 # float64 references written here
 # ---------------------------------------------------------------------------------------------
-
-
-def _quat_to_rot(q: torch.Tensor) -> torch.Tensor:
-    q = torch.nn.functional.normalize(q.double(), dim=-1)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    ).reshape(-1, 3, 3)  # fmt: skip
-
-
-def _cov(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
-    r = _quat_to_rot(quats)
-    s = torch.diag_embed(log_scales.double().exp())
-    m = r @ s
-    return m @ m.transpose(1, 2)
-
-
-def _sh_deg1_3(d: torch.Tensor) -> torch.Tensor:
-    """Real SH bands 1..3 with gsplat's constants and signs, [P, 15]."""
-    x, y, z = d.unbind(-1)
-    xx, yy, zz = x * x, y * y, z * z
-    c1 = 0.4886025119029199
-    return torch.stack(
-        [
-            -c1 * y, c1 * z, -c1 * x,
-            1.0925484305920792 * x * y, -1.0925484305920792 * y * z,
-            0.31539156525252005 * (2 * zz - xx - yy), -1.0925484305920792 * x * z,
-            0.5462742152960396 * (xx - yy),
-            -0.5900435899266435 * y * (3 * xx - yy), 2.890611442640554 * x * y * z,
-            -0.4570457994644658 * y * (4 * zz - xx - yy),
-            0.3731763325901154 * z * (2 * zz - 3 * xx - 3 * yy),
-            -0.4570457994644658 * x * (4 * zz - xx - yy), 1.445305721320277 * z * (xx - yy),
-            -0.5900435899266435 * x * (xx - 3 * yy),
-        ],
-        -1,
-    )  # fmt: skip
 
 
 def _sha(folder: Path) -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""Quaternions, polar rotations and the covariance update (reference and fast paths)."""
+"""Polar rotations and the covariance update (reference and fast paths)."""
 
 from __future__ import annotations
 
@@ -6,49 +6,19 @@ import math
 
 import pytest
 import torch
+from _reference import covariance as _cov
 
 from cagegs_ns.ops.covariance import (
     det3,
     polar_rotation,
     polar_rotation_fast,
-    quat_to_rotmat,
-    rotmat_to_quat,
     svd3_jacobi,
     update_covariance,
     update_covariance_fast,
 )
+from cagegs_ns.ops.quaternion import quat_to_rotmat
 
 F64 = torch.float64
-
-
-def _naive_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """Reference: R v = q v q* with Hamilton products, one quaternion at a time."""
-
-    def mul(a, b):
-        w1, x1, y1, z1 = a
-        w2, x2, y2, z2 = b
-        return torch.stack(
-            [
-                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            ]
-        )
-
-    out = []
-    for qi in q:
-        qi = qi / qi.norm()
-        conj = qi * torch.tensor([1.0, -1, -1, -1], dtype=qi.dtype)
-        cols = [mul(mul(qi, torch.cat([qi.new_zeros(1), e])), conj)[1:] for e in torch.eye(3, dtype=qi.dtype)]
-        out.append(torch.stack(cols, -1))
-    return torch.stack(out)
-
-
-def _cov(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
-    r = quat_to_rotmat(quats.to(F64))
-    s2 = torch.exp(2 * log_scales.to(F64))
-    return r @ torch.diag_embed(s2) @ r.transpose(-1, -2)
 
 
 def _gaussians(n: int, seed: int, device="cpu"):
@@ -63,40 +33,6 @@ def _gaussians(n: int, seed: int, device="cpu"):
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).abs().amax((-1, -2)) / b.abs().amax((-1, -2))
-
-
-# ----------------------------------------------------------------------------- quaternions
-
-
-def test_quat_to_rotmat_matches_hamilton_product(device):
-    q = torch.randn(20, 4, dtype=F64, generator=torch.Generator().manual_seed(0)) * 2
-    r = quat_to_rotmat(q.to(device)).cpu()
-    assert (r - _naive_rotmat(q)).abs().max() < 1e-14
-    assert (r @ r.transpose(1, 2) - torch.eye(3, dtype=F64)).abs().max() < 1e-14
-    assert (det3(r) - 1).abs().max() < 1e-14
-
-
-def test_quaternion_round_trip(device):
-    g = torch.Generator().manual_seed(1)
-    q = torch.nn.functional.normalize(torch.randn(500, 4, generator=g, dtype=F64), dim=-1)
-    # Hard cases for naive formulas: 180° turns (trace = -1) and near-identity.
-    axes = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=F64), dim=-1)
-    q = torch.cat(
-        [q, torch.cat([torch.zeros(50, 1, dtype=F64), axes], 1), torch.tensor([[1.0, 1e-9, 0, 0]], dtype=F64)]
-    )
-    q = q.to(device)
-    back = rotmat_to_quat(quat_to_rotmat(q))
-    canon = torch.where(q[:, :1] < 0, -q, q)
-    canon = torch.nn.functional.normalize(canon, dim=-1)
-    # w = 0 quaternions are canonical only up to sign: compare rotations there.
-    same = (back - canon).abs().amax(1) < 1e-12
-    assert same[:500].all()
-    assert (quat_to_rotmat(back) - quat_to_rotmat(q)).abs().max() < 1e-14
-    assert (back[:, 0] >= 0).all() and (back.norm(dim=1) - 1).abs().max() < 1e-15
-
-
-def test_zero_quaternion_is_identity():
-    assert torch.equal(quat_to_rotmat(torch.zeros(1, 4, dtype=F64))[0], torch.eye(3, dtype=F64))
 
 
 # ----------------------------------------------------------------------------- reference path

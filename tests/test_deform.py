@@ -7,8 +7,9 @@ import math
 import pytest
 import torch
 import trimesh
+from _reference import covariance as _covariance
 
-from cagegs_ns.ops.covariance import polar_rotation, quat_to_rotmat
+from cagegs_ns.ops.covariance import polar_rotation
 from cagegs_ns.ops.deform import (
     DeformField,
     DeformSettings,
@@ -20,6 +21,7 @@ from cagegs_ns.ops.deform import (
     deform_splats,
     interpolate_cage,
 )
+from cagegs_ns.ops.quaternion import quat_to_rotmat
 from cagegs_ns.ops.sh import rotate_sh
 from cagegs_ns.types import Cage, Splats
 
@@ -57,8 +59,7 @@ def _splats(n: int, seed: int, degree: int = 3, radius: float = 0.7, dtype=F64, 
 
 
 def _cov(splats: Splats) -> torch.Tensor:
-    r = quat_to_rotmat(splats.quats.to(F64))
-    return r @ torch.diag_embed(torch.exp(2 * splats.scales.to(F64))) @ r.transpose(1, 2)
+    return _covariance(splats.quats, splats.scales)
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

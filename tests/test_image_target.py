@@ -309,7 +309,7 @@ def test_linear_deformer_identity_and_affine(small_case):
     assert bool(d.inside.all())
     means, covs = d.deform(cage.verts)
     torch.testing.assert_close(means, splats.means.double(), atol=1e-6, rtol=0)
-    from cagegs_ns.ops.covariance import quat_to_rotmat
+    from cagegs_ns.ops.quaternion import quat_to_rotmat
 
     rot = quat_to_rotmat(splats.quats.double())
     s2 = torch.exp(2 * splats.scales.double())

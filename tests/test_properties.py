@@ -15,13 +15,13 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from cagegs_ns.cage.template import icosphere  # noqa: E402
-from cagegs_ns.ops.covariance import quat_to_rotmat  # noqa: E402
 from cagegs_ns.ops.deform import (  # noqa: E402
     DeformSettings,
     apply_deformation,
     apply_deformation_fast,
     compute_deformation,
 )
+from cagegs_ns.ops.quaternion import quat_to_rotmat  # noqa: E402
 from cagegs_ns.types import Cage, Splats  # noqa: E402
 
 SETTINGS = settings(

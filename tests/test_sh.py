@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cagegs_ns.ops.covariance import quat_to_rotmat
+from cagegs_ns.ops.quaternion import quat_to_rotmat
 from cagegs_ns.ops.sh import (
     NUM_DIRECTIONS,
     NUM_DIRECTIONS_FAST,

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _reference import covariance as _covariance
+from _reference import polar_rotation as _polar
 
 pytest.importorskip("nerfstudio")
 
@@ -36,34 +38,8 @@ BIN = Path(sys.executable).parent
 # ---------------------------------------------------------------------- naive references
 
 
-def _rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """Reference wxyz -> rotation matrix, one Gaussian at a time (float64)."""
-    out = []
-    for w, x, y, z in torch.nn.functional.normalize(quats.double(), dim=-1).tolist():
-        out.append(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
-    return torch.tensor(out, dtype=torch.float64)
-
-
-def _covariance(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
-    rot = _rotmat(quats)
-    return rot @ torch.diag_embed(torch.exp(2 * log_scales.double())) @ rot.transpose(1, 2)
-
-
 def _jac(lam: float) -> torch.Tensor:
     return lam * A + (1 - lam) * torch.eye(3, dtype=torch.float64)
-
-
-def _polar(m: torch.Tensor) -> torch.Tensor:
-    u, _, vh = torch.linalg.svd(m)
-    r = u @ vh
-    assert torch.linalg.det(r) > 0
-    return r
 
 
 def _sh(coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:

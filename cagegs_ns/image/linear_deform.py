@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from cagegs_ns.ops.covariance import quat_to_rotmat
 from cagegs_ns.ops.mvc import chunk_slices, default_chunk_elements, mean_value_coordinates
+from cagegs_ns.ops.quaternion import quat_to_rotmat
 from cagegs_ns.types import Cage, Splats
 
 

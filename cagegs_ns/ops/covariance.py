@@ -1,4 +1,4 @@
-"""Rotations, quaternions and the covariance update of deformed Gaussians (DESIGN.md §7).
+"""The covariance update of deformed Gaussians and the polar rotation of their Jacobians (DESIGN.md §7).
 
 Conventions:
     Quaternions are wxyz. Scales are log scales. Rotation matrices act on column vectors, so a
@@ -27,6 +27,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from cagegs_ns.ops.quaternion import check_mat3, check_quats, quat_to_rotmat, rotmat_to_quat
+
 DEFAULT_MIN_SCALE = 1e-10
 """Absolute floor for deformed scales (before the log), so collapsed axes never give -inf."""
 
@@ -47,82 +49,9 @@ def _use_jacobi(method: SvdMethod, device: torch.device) -> bool:
     return method == "jacobi" or (method == "auto" and device.type == "cuda")
 
 
-def _check_mat3(name: str, m: Tensor) -> None:
-    if m.dim() < 2 or m.shape[-2:] != (3, 3):
-        raise ValueError(f"{name} must have shape [..., 3, 3], got {tuple(m.shape)}")
-
-
-def _check_quats(quats: Tensor) -> None:
-    if quats.dim() < 1 or quats.shape[-1] != 4:
-        raise ValueError(f"quats must have shape [..., 4] (wxyz), got {tuple(quats.shape)}")
-
-
 def det3(m: Tensor) -> Tensor:
     """Determinants [...] of [..., 3, 3] matrices by the triple product (no LU; any batch size)."""
     return (m[..., 0] * torch.linalg.cross(m[..., 1], m[..., 2], dim=-1)).sum(-1)
-
-
-def quat_to_rotmat(quats: Tensor) -> Tensor:
-    """Rotation matrices of quaternions.
-
-    Args:
-        quats: [..., 4] quaternions, wxyz; normalised here (need not be unit). A zero quaternion
-            gives the identity.
-
-    Returns:
-        [..., 3, 3] rotation matrices (act on column vectors).
-    """
-    _check_quats(quats)
-    norm = quats.norm(dim=-1, keepdim=True)
-    # Built on the device (fill_, not `unit[0] = 1.0`, which copies a host scalar): CUDA-graph safe.
-    unit = torch.zeros(4, dtype=quats.dtype, device=quats.device)
-    unit[:1].fill_(1.0)
-    q = torch.where(norm > 0, quats / norm.clamp(min=torch.finfo(quats.dtype).tiny), unit)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return torch.stack([torch.stack(r, -1) for r in rows], -2)
-
-
-def rotmat_to_quat(rotmats: Tensor) -> Tensor:
-    """Unit quaternions of rotation matrices (Shepperd's method, branch-free).
-
-    Of the four algebraically equivalent formulas, each element uses the one with the largest
-    pivot (``1 + trace`` or ``1 + 2 r_ii - trace``), so no square root or division ever sees a
-    cancelled quantity. Slightly non-orthogonal input gives the nearest-quaternion's direction.
-
-    Args:
-        rotmats: [..., 3, 3] rotation matrices (det +1).
-
-    Returns:
-        [..., 4] unit quaternions, wxyz, canonical sign ``w >= 0``.
-    """
-    _check_mat3("rotmats", rotmats)
-    r = rotmats
-    r00, r01, r02 = r[..., 0, 0], r[..., 0, 1], r[..., 0, 2]
-    r10, r11, r12 = r[..., 1, 0], r[..., 1, 1], r[..., 1, 2]
-    r20, r21, r22 = r[..., 2, 0], r[..., 2, 1], r[..., 2, 2]
-    # Candidate k is 4 q_k q (up to sign), k = w, x, y, z; its pivot t_k = 4 q_k^2.
-    t_w = 1 + r00 + r11 + r22
-    t_x = 1 + r00 - r11 - r22
-    t_y = 1 - r00 + r11 - r22
-    t_z = 1 - r00 - r11 + r22
-    cand = torch.stack(
-        [
-            torch.stack([t_w, r21 - r12, r02 - r20, r10 - r01], -1),
-            torch.stack([r21 - r12, t_x, r10 + r01, r02 + r20], -1),
-            torch.stack([r02 - r20, r10 + r01, t_y, r21 + r12], -1),
-            torch.stack([r10 - r01, r02 + r20, r21 + r12, t_z], -1),
-        ],
-        -2,
-    )  # [..., 4, 4]
-    best = torch.stack([t_w, t_x, t_y, t_z], -1).argmax(-1)  # [...]
-    q = torch.gather(cand, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True).clamp(min=torch.finfo(q.dtype).tiny)
-    return torch.where(q[..., :1] < 0, -q, q)
 
 
 def _log_scales(sigma: Tensor, min_scale: float) -> Tensor:
@@ -135,7 +64,7 @@ def _check_min_scale(min_scale: float) -> None:
 
 
 def _check_update_args(quats: Tensor, log_scales: Tensor, jac: Tensor) -> None:
-    _check_quats(quats)
+    check_quats(quats)
     if quats.dim() != 2:
         raise ValueError(f"quats must have shape [N, 4], got {tuple(quats.shape)}")
     n = quats.shape[0]
@@ -210,7 +139,7 @@ def polar_rotation(jac: Tensor, method: SvdMethod = "auto") -> Tensor:
     Returns:
         [..., 3, 3] rotations in J's dtype.
     """
-    _check_mat3("J", jac)
+    check_mat3("J", jac)
     if _use_jacobi(method, jac.device):
         flat = jac.reshape(-1, 3, 3).to(torch.float64)
         return polar_rotation_fast(flat).reshape(jac.shape).to(jac.dtype)
@@ -310,7 +239,7 @@ def svd3_jacobi(m: Tensor, sweeps: int = DEFAULT_JACOBI_SWEEPS) -> tuple[Tensor,
         singular values (descending in magnitude; the last one carries the sign of det M) such
         that ``m ≈ u diag(sigma) v^T``.
     """
-    _check_mat3("m", m)
+    check_mat3("m", m)
     if m.dim() != 3:
         raise ValueError(f"m must have shape [N, 3, 3], got {tuple(m.shape)}")
     a, v = _jacobi_columns(m, sweeps)
@@ -374,7 +303,7 @@ def polar_rotation_fast(jac: Tensor, sweeps: int = DEFAULT_JACOBI_SWEEPS) -> Ten
     Returns:
         [N, 3, 3] rotations (det +1).
     """
-    _check_mat3("J", jac)
+    check_mat3("J", jac)
     if jac.dim() != 3:
         raise ValueError(f"J must have shape [N, 3, 3], got {tuple(jac.shape)}")
     good = torch.isfinite(jac).all(-1).all(-1)
