@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _tiny_vit import TinyViT
 
 from cagegs_ns.eval import metrics as M
 from cagegs_ns.eval.dino import (
     DinoFeatureExtractor,
     DinoUnavailable,
-    TinyViT,
     dino_directional_similarity,
     directional_similarity,
     load_dino,
@@ -316,7 +316,8 @@ def _fake_hub(tmp_path: Path) -> tuple[Path, Path, TinyViT]:
     hub.mkdir()
     (hub / "hubconf.py").write_text(
         "dependencies = ['torch']\n"
-        "from cagegs_ns.eval.dino import TinyViT\n"
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from _tiny_vit import TinyViT\n"
         "def dinov2_vits14(pretrained=True, **kwargs):\n"
         "    assert not pretrained, 'the loader must never ask the hub for weights'\n"
         "    return TinyViT(patch_size=14, dim=32, depth=2, heads=4, grid=4)\n"

@@ -208,21 +208,6 @@ def load_textured_mesh(path: str | os.PathLike, texture: str | os.PathLike | Non
     return TexturedMesh(parts)
 
 
-def normalise_mesh(mesh: TexturedMesh, half_extent: float = 1.0) -> tuple[TexturedMesh, np.ndarray, float]:
-    """Centre on the bounding-box centre and scale so the largest half-extent is ``half_extent``.
-
-    Returns:
-        (mesh, center [3], scale): new verts = (verts − center) · scale.
-    """
-    lo, hi = mesh.bounds()
-    center = 0.5 * (lo + hi)
-    size = float(0.5 * (hi - lo).max())
-    if size <= 0:
-        raise ValueError("cannot normalise a mesh of zero extent")
-    scale = half_extent / size
-    return mesh.map_verts(lambda v: (v - center) * scale), center, scale
-
-
 # --------------------------------------------------------------------------------------------------
 # refinement
 # --------------------------------------------------------------------------------------------------

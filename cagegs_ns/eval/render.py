@@ -112,18 +112,6 @@ def render_pipeline(pipeline: Any, cameras: CameraSet) -> tuple[Tensor, Tensor]:
     return torch.stack(rgbs), torch.stack(accs)
 
 
-def render_run(
-    config_path: str | os.PathLike, cameras: CameraSet, background: str = "white"
-) -> tuple[Tensor, Tensor]:
-    """Load a run and render dataset-frame cameras (see :func:`render_pipeline`); frees the GPU after."""
-    pipeline = load_pipeline(config_path, background)
-    try:
-        return render_pipeline(pipeline, to_run_frame(cameras, config_path))
-    finally:
-        del pipeline
-        torch.cuda.empty_cache()
-
-
 def train_cameras(pipeline: Any) -> CameraSet:
     """The training cameras of a loaded pipeline (run frame) as a CameraSet (shared intrinsics of camera 0)."""
     cams = pipeline.datamanager.train_dataset.cameras

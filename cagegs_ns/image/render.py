@@ -14,7 +14,6 @@ Two backends with the same maths (EWA splatting as in gsplat's ``classic`` mode)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -176,15 +175,3 @@ def render_alpha(
     if which == "gsplat":
         return _render_gsplat(means, covars, opacities, camera, eps2d)
     return _render_torch(means, covars, opacities, camera, eps2d)
-
-
-def render_alphas(
-    means: Tensor,
-    covars: Tensor,
-    opacities: Tensor,
-    cameras: Sequence[PinholeCamera],
-    backend: Backend = "auto",
-    eps2d: float = DEFAULT_EPS2D,
-) -> list[Tensor]:
-    """:func:`render_alpha` for several cameras (each its own [H, W])."""
-    return [render_alpha(means, covars, opacities, cam, backend, eps2d) for cam in cameras]
