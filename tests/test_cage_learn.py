@@ -22,8 +22,8 @@ from cagegs_ns.cage.template import (
     load_template,
     radial_gauge,
     resolve_template,
-    signed_volume,
 )
+from cagegs_ns.io.mesh import cage_signed_volume as signed_volume
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
@@ -86,6 +86,20 @@ def test_icosphere_42_is_closed_outward_and_unit():
     torch.testing.assert_close(c.verts.norm(dim=1), torch.ones(42, dtype=torch.float64))
     assert _edges_ok(c) and signed_volume(c) > 0 and is_convex(c)
     assert [icosphere(n).num_verts for n in (12, 40, 162, 600)] == [12, 42, 162, 642]
+
+
+def test_icosphere_42_keeps_its_exact_vertex_and_face_order():
+    """The default template is pinned bit for bit: learned cages and manual cage edits use its order."""
+    import hashlib
+
+    def digest(a: torch.Tensor) -> str:
+        return hashlib.sha256(a.numpy().tobytes()).hexdigest()
+
+    projected, flat = icosphere(42), icosphere(42, project=False)
+    assert digest(projected.verts) == "28a9c5188a82b7baed4f9608bef37135371f66889144cd4069aa3b334fdc36f0"
+    assert digest(flat.verts) == "1534fbf92296b80afc883d61af0e9adff7d0e1bfd31523c18fe93801339db2a9"
+    faces = "99efa1ddb2ce84a8bd08a57f25e9f98706b4349a7441bc764e40333f2290ad6c"
+    assert digest(projected.faces) == faces and digest(flat.faces) == faces
 
 
 @pytest.mark.skipif(

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from cagegs_ns.io.mesh import cage_is_closed_manifold, cage_signed_volume, obj_text, read_cage, write_obj
+from cagegs_ns.io.mesh import (
+    cage_is_closed_manifold,
+    cage_signed_volume,
+    check_cage,
+    obj_text,
+    read_cage,
+    write_obj,
+)
 from cagegs_ns.types import Cage
 
 
@@ -102,3 +109,27 @@ def test_obj_text_validates():
         obj_text(np.zeros((3, 2)), np.zeros((1, 3), dtype=int))
     with pytest.raises(ValueError, match="face indices must be in"):
         obj_text(np.zeros((3, 3)), np.array([[0, 1, 3]]))
+
+
+def test_check_cage_is_the_one_policy():
+    cage = _icosphere(1)
+    assert check_cage(cage, "c") is cage  # outward already: unchanged
+    inward = Cage(cage.verts, cage.faces[:, [0, 2, 1]])
+    fixed = check_cage(inward, "c")
+    assert cage_signed_volume(fixed) == pytest.approx(cage_signed_volume(cage), rel=1e-12)
+    with pytest.raises(ValueError, match="my cage is not a closed 2-manifold triangle mesh: not closed"):
+        check_cage(Cage(cage.verts, cage.faces[:-1]), "my cage")
+    flat = Cage(cage.verts * torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64), cage.faces)
+    with pytest.raises(ValueError, match="my cage has zero volume"):
+        check_cage(flat, "my cage")
+
+
+def test_read_cage_merges_vertices_on_request(tmp_path):
+    import trimesh
+
+    cage = _icosphere(1)
+    soup = cage.verts[cage.faces.reshape(-1)].numpy()  # every triangle's corners apart, as STL stores them
+    trimesh.Trimesh(soup, np.arange(len(soup)).reshape(-1, 3), process=False).export(tmp_path / "s.stl")
+    assert read_cage(tmp_path / "s.stl").num_verts == len(soup)
+    merged = read_cage(tmp_path / "s.stl", merge_vertices=True)
+    assert merged.num_verts == cage.num_verts and cage_is_closed_manifold(merged)[0]

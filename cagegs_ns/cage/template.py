@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cagegs_ns.io.mesh import cage_signed_volume, check_cage, read_cage
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
 
@@ -45,7 +46,12 @@ def icosahedron() -> Cage:
 
 
 def _subdivide(verts: np.ndarray, faces: np.ndarray, project: bool) -> tuple[np.ndarray, np.ndarray]:
-    """1-to-4 split of every face at its edge midpoints, optionally projected on the unit sphere."""
+    """1-to-4 split of every face at its edge midpoints, optionally projected on the unit sphere.
+
+    Written here rather than ``trimesh.remesh.subdivide`` because that numbers the new vertices and
+    faces in another order: the default template's vertex order (what learned cages and manual cage
+    edits are written in) must not change.
+    """
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     edges_sorted = np.sort(edges, axis=1)
     unique, inverse = np.unique(edges_sorted, axis=0, return_inverse=True)
@@ -105,28 +111,17 @@ def fibonacci_sphere(num_verts: int) -> Cage:
 
 
 def load_template(path: str | Path) -> Cage:
-    """A user cage from a mesh file (any format trimesh reads), checked closed and wound outward.
+    """A user cage from a mesh file (any format trimesh reads, coincident vertices merged), checked
+    by :func:`~cagegs_ns.io.mesh.check_cage` and wound outward.
 
     Raises:
         ValueError: missing file, not a closed 2-manifold triangle mesh, or zero volume.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"cage template file not found: {path}")
-    mesh = trimesh.load(path, force="mesh", process=True)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError(f"cage template {path} is not a triangle mesh")
-    if not mesh.is_watertight:
-        raise ValueError(f"cage template {path} is not a closed 2-manifold (watertight) mesh")
-    if not mesh.is_winding_consistent:
-        raise ValueError(f"cage template {path} has inconsistent face winding")
-    verts = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float64)
-    cage = Cage(verts, torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int64))
-    if abs(signed_volume(cage)) < 1e-12 * float(cage.verts.abs().amax()) ** 3:
-        raise ValueError(f"cage template {path} has zero volume")
-    return _orient_outward(cage)
+    cage = read_cage(path, merge_vertices=True)
+    return check_cage(Cage(cage.verts, cage.faces), f"cage template {path}")
 
 
 def resolve_template(spec: str | Path | Cage) -> Cage:
@@ -159,13 +154,6 @@ def is_convex(cage: Cage, tol: float = 1e-9) -> bool:
     return bool((height.sum(-1) <= tol * size).all())
 
 
-def signed_volume(cage: Cage) -> float:
-    """Signed volume of a closed cage: positive for outward winding."""
-    v = cage.verts.to(torch.float64)
-    a, b, c = v[cage.faces[:, 0]], v[cage.faces[:, 1]], v[cage.faces[:, 2]]
-    return float((a * torch.cross(b, c, dim=-1)).sum() / 6.0)
-
-
 def _orient_outward(cage: Cage, per_face: bool = False) -> Cage:
     """Flip the winding of a closed cage if it is inward (per face for convex hulls)."""
     faces = cage.faces.clone()
@@ -176,7 +164,7 @@ def _orient_outward(cage: Cage, per_face: bool = False) -> Cage:
         inward = (n * ((a + b + c) / 3.0 - v.mean(0))).sum(-1) < 0
         faces[inward] = faces[inward][:, [0, 2, 1]]
         cage = Cage(cage.verts, faces)
-    if signed_volume(cage) < 0:
+    if cage_signed_volume(cage) < 0:
         cage = Cage(cage.verts, faces[:, [0, 2, 1]])
     return cage
 

@@ -62,7 +62,7 @@ def write_obj(path: str | os.PathLike, verts: Tensor | np.ndarray, faces: Tensor
     return atomic_write_text(path, obj_text(verts, faces, header="written by cagegs_ns"))
 
 
-def read_cage(path: str | os.PathLike) -> Cage:
+def read_cage(path: str | os.PathLike, merge_vertices: bool = False) -> Cage:
     """Read a triangle cage from any format trimesh reads (.obj .off .ply .stl .glb ...).
 
     Loaded with `process=False` (and `maintain_order=True` for OBJ), so vertices keep the file's order
@@ -71,6 +71,8 @@ def read_cage(path: str | os.PathLike) -> Cage:
 
     Args:
         path: mesh file.
+        merge_vertices: merge coincident vertices (trimesh's ``process=True``), for formats such as
+            STL that store every triangle's corners apart. The file's vertex order is then lost.
 
     Returns:
         Cage with verts [V, 3] float64 and faces [F, 3] int64.
@@ -83,9 +85,9 @@ def read_cage(path: str | os.PathLike) -> Cage:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"cage file {path} does not exist")
-    kwargs = {"maintain_order": True} if path.suffix.lower() == ".obj" else {}
+    kwargs = {"maintain_order": True} if path.suffix.lower() == ".obj" and not merge_vertices else {}
     try:
-        mesh = trimesh.load(str(path), process=False, force="mesh", **kwargs)
+        mesh = trimesh.load(str(path), process=merge_vertices, force="mesh", **kwargs)
     except Exception as e:
         raise ValueError(f"{path}: cannot read a mesh ({e})") from e
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
@@ -96,7 +98,7 @@ def read_cage(path: str | os.PathLike) -> Cage:
 
 
 def cage_signed_volume(cage: Cage) -> float:
-    """Signed enclosed volume (> 0 for an outward-wound closed cage)."""
+    """Signed enclosed volume of a closed cage (> 0 for outward winding), as a Python float."""
     v = cage.verts.detach().cpu().double()
     tri = v[cage.faces.cpu()]  # [F, 3, 3]
     return float(torch.einsum("fi,fi->f", tri[:, 0], torch.linalg.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
@@ -108,7 +110,8 @@ def cage_is_closed_manifold(cage: Cage) -> tuple[bool, str]:
     Checked in order: indices in range, no degenerate face (repeated vertex), no duplicate face,
     every vertex used, every edge shared by exactly two faces, consistent orientation (each directed
     edge used once), and every vertex's faces forming one fan (no two sheets touching at a vertex).
-    Winding direction is not checked here; see `cage_signed_volume`.
+    Winding direction is not checked here; see `cage_signed_volume` (both together:
+    :func:`check_cage`).
 
     Args:
         cage: the cage.
@@ -176,3 +179,27 @@ def cage_is_closed_manifold(cage: Cage) -> tuple[bool, str]:
     if len(bad):
         return False, f"non-manifold vertex {int(bad[0])}: its faces form more than one fan"
     return True, "ok"
+
+
+def check_cage(cage: Cage, what: str) -> Cage:
+    """The package's one cage-validity policy: a closed, consistently wound 2-manifold of non-zero
+    volume, returned wound outward (faces flipped when the file winds it inward).
+
+    Args:
+        cage: the cage.
+        what: how to name the cage in messages (e.g. ``"cage template cage.obj"``).
+
+    Returns:
+        The cage, wound outward (a new Cage when its faces were flipped).
+
+    Raises:
+        ValueError: "<what> is not a closed 2-manifold triangle mesh: <reason>", or "<what> has zero
+            volume".
+    """
+    ok, why = cage_is_closed_manifold(cage)
+    if not ok:
+        raise ValueError(f"{what} is not a closed 2-manifold triangle mesh: {why}")
+    volume = cage_signed_volume(cage)
+    if abs(volume) < 1e-12 * float(cage.verts.detach().abs().amax()) ** 3:
+        raise ValueError(f"{what} has zero volume")
+    return cage if volume > 0 else Cage(cage.verts, cage.faces[:, [0, 2, 1]])
