@@ -162,6 +162,29 @@ def test_f_rest_is_channel_major(tmp_path):
             assert torch.all(rest[:, k, c] == 100 * c + k)
 
 
+# Digests of what the writers wrote before they went through plyfile (the package at version 0.1.0).
+_WRITTEN_BEFORE = {
+    ("plain", 0): "6f2e899c73fdbcba9f82e03805101e71e325cd54b37359730fecfee65e264f8d",
+    ("plain", 3): "d17ef6a965a5092d8696f9c8b18700801bdfd5ddfdb03f7129c05ecee78ff663",
+    ("compressed", 0): "5270c5eb97743e52d65d223c7bfe2b16f14056a0c1975c3730b745e6a40403a2",
+    ("compressed", 2): "3e5d5591127270645c60f8a68de3bd8cb29a15d351851ea2519f84f8e19d53d5",
+}
+
+
+@pytest.mark.parametrize("layout, sh_degree", sorted(_WRITTEN_BEFORE))
+def test_written_bytes_are_unchanged(tmp_path, layout, sh_degree):
+    import hashlib
+
+    from cagegs_ns import __version__
+
+    if layout == "plain":
+        path = write_gaussian_ply(tmp_path / "a.ply", random_splats(37, sh_degree, seed=5))
+    else:
+        path = write_compressed_gaussian_ply(tmp_path / "a.ply", random_splats(300, sh_degree, seed=6))
+    raw = path.read_bytes().replace(f"cagegs_ns {__version__}\n".encode(), b"cagegs_ns 0.1.0\n", 1)
+    assert hashlib.sha256(raw).hexdigest() == _WRITTEN_BEFORE[(layout, sh_degree)]
+
+
 # ---------------------------------------------------------------------- errors and kinds
 
 

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+from plyfile import PlyData, PlyElement, PlyParseError
 
 from cagegs_ns.io.atomic import atomic_open
 from cagegs_ns.types import Splats
@@ -62,82 +63,28 @@ COMPRESSED_VERTEX_REQUIRED = ("packed_position", "packed_rotation", "packed_scal
 
 PlyKind = Literal["gaussian", "compressed_gaussian", "mesh", "points"]
 
-_MAX_HEADER_BYTES = 1 << 20
-_PLY_TYPES = {
-    "char": "i1",
-    "int8": "i1",
-    "uchar": "u1",
-    "uint8": "u1",
-    "short": "i2",
-    "int16": "i2",
-    "ushort": "u2",
-    "uint16": "u2",
-    "int": "i4",
-    "int32": "i4",
-    "uint": "u4",
-    "uint32": "u4",
-    "float": "f4",
-    "float32": "f4",
-    "double": "f8",
-    "float64": "f8",
-}
-
-
 # --------------------------------------------------------------------------------------------------
 # header inspection
 # --------------------------------------------------------------------------------------------------
 
 
-def _read_header(path: Path) -> tuple[str, list[tuple[str, int, dict[str, str]]]]:
-    """Parse a PLY header without reading the body.
+def _read_header(path: Path) -> PlyData:
+    """The header of a PLY file (elements with their counts and properties, no data), by plyfile.
 
-    Returns:
-        (format, elements): format as in the header ("binary_little_endian", "ascii", ...);
-        elements as (name, count, {property name: type}) in file order, list properties typed
-        "list".
+    Raises:
+        ValueError: "<path> is not a PLY file ..." when plyfile cannot parse a header.
     """
     with open(path, "rb") as f:
-        magic = f.readline(16)
-        if magic.strip() != b"ply":
-            raise ValueError(f"{path} is not a PLY file (no 'ply' magic line)")
-        fmt = ""
-        elements: list[tuple[str, int, dict[str, str]]] = []
-        read = len(magic)
-        while True:
-            line = f.readline(4096)
-            read += len(line)
-            if not line:
-                raise ValueError(f"{path}: PLY header has no end_header line")
-            if read > _MAX_HEADER_BYTES:
-                raise ValueError(f"{path}: PLY header longer than {_MAX_HEADER_BYTES} bytes")
-            words = line.decode("ascii", errors="replace").split()
-            if not words:
-                continue
-            key = words[0]
-            if key == "end_header":
-                break
-            if key == "format" and len(words) >= 2:
-                fmt = words[1]
-            elif key == "element" and len(words) >= 3:
-                try:
-                    count = int(words[2])
-                except ValueError as e:
-                    raise ValueError(f"{path}: bad PLY element line {line!r}") from e
-                elements.append((words[1], count, {}))
-            elif key == "property" and len(words) >= 3:
-                if not elements:
-                    raise ValueError(f"{path}: PLY property before any element")
-                if words[1] == "list":
-                    if len(words) < 5:
-                        raise ValueError(f"{path}: bad PLY list property line {line!r}")
-                    elements[-1][2][words[4]] = "list"
-                else:
-                    elements[-1][2][words[2]] = words[1]
-    return fmt, elements
+        try:
+            # plyfile parses the header apart from the body only in this (private, long-stable) step;
+            # PlyData.read would also read the body, e.g. every face of a large mesh.
+            return PlyData._parse_header(f)
+        except (PlyParseError, UnicodeDecodeError, ValueError) as e:
+            raise ValueError(f"{path} is not a PLY file or its header is malformed ({e})") from e
 
 
-def _kind_from_header(elements: list[tuple[str, int, dict[str, str]]]) -> PlyKind | None:
-    by_name = {name: (count, props) for name, count, props in elements}
+def _kind_from_header(header: PlyData) -> PlyKind | None:
+    by_name = {e.name: (e.count, [p.name for p in e.properties]) for e in header.elements}
     vertex = by_name.get("vertex")
     chunk = by_name.get("chunk")
     if vertex is not None and chunk is not None and all(p in vertex[1] for p in COMPRESSED_VERTEX_REQUIRED):
@@ -168,10 +115,10 @@ def ply_kind(path: str | os.PathLike) -> PlyKind:
         ValueError: if the file is not a PLY file or has no usable vertex element.
     """
     path = Path(path)
-    _, elements = _read_header(path)
-    kind = _kind_from_header(elements)
+    header = _read_header(path)
+    kind = _kind_from_header(header)
     if kind is None:
-        names = [e[0] for e in elements]
+        names = [e.name for e in header.elements]
         raise ValueError(f"{path}: PLY file has no vertex element with x, y, z (elements: {names})")
     return kind
 
@@ -360,10 +307,8 @@ def read_gaussian_ply(path: str | os.PathLike) -> Splats:
         ValueError: if the file is not PLY, or lacks Gaussian-splat properties (the message names
             the missing ones).
     """
-    from plyfile import PlyData, PlyParseError
-
     path = Path(path)
-    _, elements = _read_header(path)  # fast, clear errors for non-PLY files
+    _read_header(path)  # fast, clear errors for non-PLY files
     try:
         ply = PlyData.read(str(path))
     except (PlyParseError, ValueError, EOFError) as e:
@@ -438,23 +383,18 @@ def write_gaussian_ply(path: str | os.PathLike, splats: Splats) -> Path:
         axis=1,
     )
     names = gaussian_ply_property_names(splats.sh_degree)
-    dtype = np.dtype([(name, "<f4") for name in names])
-    body = np.ascontiguousarray(cols, dtype="<f4").view(dtype).reshape(n)
-    header = "".join(
-        [
-            "ply\n",
-            "format binary_little_endian 1.0\n",
-            f"comment Generated by cagegs_ns {__version__}\n",
-            "comment Vertical Axis: z\n",
-            f"element vertex {n}\n",
-            *(f"property float {name}\n" for name in names),
-            "end_header\n",
-        ]
+    body = (
+        np.ascontiguousarray(cols, dtype="<f4").view(np.dtype([(name, "<f4") for name in names])).reshape(n)
     )
-    with atomic_open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(memoryview(body).cast("B"))
+    comments = [f"Generated by cagegs_ns {__version__}", "Vertical Axis: z"]
+    _write_ply(path, [PlyElement.describe(body, "vertex")], comments)
     return Path(path)
+
+
+def _write_ply(path: str | os.PathLike, elements: list[PlyElement], comments: list[str]) -> None:
+    """Write binary little-endian PLY elements with plyfile, atomically."""
+    with atomic_open(path, "wb") as f:
+        PlyData(elements, text=False, byte_order="<", comments=comments).write(f)
 
 
 def _pack_unorm(t: np.ndarray, bits: int) -> np.ndarray:
@@ -543,26 +483,16 @@ def write_compressed_gaussian_ply(path: str | os.PathLike, splats: Splats) -> Pa
         np.dtype([(k, "<u4") for k in COMPRESSED_VERTEX_REQUIRED])
     )
 
+    elements = [
+        PlyElement.describe(chunk_arr.reshape(n_chunks), "chunk"),
+        PlyElement.describe(vert_arr.reshape(n), "vertex"),
+    ]
     rest = splats.features_rest.detach().cpu().double().numpy()
     m = rest.shape[1] * 3
-    lines = [
-        "ply",
-        "format binary_little_endian 1.0",
-        "comment Generated by cagegs_ns (SuperSplat compressed layout)",
-        f"element chunk {n_chunks}",
-        *(f"property float {k}" for k in chunk_names),
-        f"element vertex {n}",
-        *(f"property uint {k}" for k in COMPRESSED_VERTEX_REQUIRED),
-    ]
-    sh_bytes = b""
     if m:
         flat = rest.transpose(0, 2, 1).reshape(n, m)
-        sh_bytes = np.clip(np.trunc((flat / 8.0 + 0.5) * 256.0), 0, 255).astype(np.uint8).tobytes()
-        lines += [f"element sh {n}", *(f"property uchar f_rest_{i}" for i in range(m))]
-    lines.append("end_header\n")
-    with atomic_open(path, "wb") as f:
-        f.write("\n".join(lines).encode("ascii"))
-        f.write(chunk_arr.tobytes())
-        f.write(vert_arr.tobytes())
-        f.write(sh_bytes)
+        sh = np.clip(np.trunc((flat / 8.0 + 0.5) * 256.0), 0, 255).astype(np.uint8)
+        sh_arr = np.ascontiguousarray(sh).view(np.dtype([(f"f_rest_{i}", "u1") for i in range(m)])).reshape(n)
+        elements.append(PlyElement.describe(sh_arr, "sh"))
+    _write_ply(path, elements, ["Generated by cagegs_ns (SuperSplat compressed layout)"])
     return Path(path)
