@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cagegs_ns.eval.cameras import focal_from_fov, framing_distance, look_at
 from cagegs_ns.offline_weights import ALEXNET_FILE, ensure_offline_alexnet
 from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import GAUSS_PARAM_NAMES, Splats
@@ -202,18 +203,6 @@ def make_procedural_target_mesh(shape: ChairShape | None = None):
 # --------------------------------------------------------------------------------------------------
 
 
-def _look_at_c2w(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """4x4 camera-to-world matrix, OpenGL/nerfstudio convention (camera looks along -z, y up)."""
-    fwd = target - eye
-    fwd = fwd / np.linalg.norm(fwd)
-    right = np.cross(fwd, up)
-    right = right / np.linalg.norm(right)
-    cam_up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, -fwd, eye
-    return c2w
-
-
 def render_point_splat(
     splats: Splats,
     c2w: np.ndarray,
@@ -300,8 +289,8 @@ def write_views_dataset(
     lo, hi = (x.min(axis=0), x.max(axis=0)) if len(x) else (np.zeros(3), np.zeros(3))
     centre = (lo + hi) / 2
     radius_obj = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
-    focal = size / 2 / math.tan(math.radians(fov_deg) / 2)
-    dist = radius_obj / math.sin(math.radians(fov_deg) / 2) * 1.1
+    focal = focal_from_fov(fov_deg, size)
+    dist = framing_distance(radius_obj, fov_deg, margin=1.1)
     elev = math.radians(elevation_deg)
     frames = []
     for i in range(n_views):
@@ -309,7 +298,7 @@ def write_views_dataset(
         eye = centre + dist * np.array(
             [math.cos(elev) * math.sin(az), math.sin(elev), math.cos(elev) * math.cos(az)]
         )
-        c2w = _look_at_c2w(eye, centre, np.array([0.0, 1.0, 0.0]))
+        c2w = look_at(eye, centre, (0.0, 1.0, 0.0))
         img = render_point_splat(splats, c2w, focal, size)
         name = f"images/frame_{i:05d}.png"
         Image.fromarray(img).save(data_dir / name)

@@ -1,7 +1,11 @@
-"""Pinhole cameras for the benchmarks: orbits, projection, OpenGL matrices, nerfstudio transforms.json.
+"""The package's pinhole cameras: one camera (:class:`PinholeCamera`), a set sharing intrinsics
+(:class:`CameraSet`), look-at and orbits, projection, OpenGL matrices, nerfstudio ``transforms.json``
+and the run's ``dataparser_transforms.json``.
 
 Conventions:
-    Camera-to-world matrices [C, 4, 4] use the nerfstudio/OpenGL convention: the camera looks along
+    :class:`PinholeCamera` stores its pose in the **OpenCV** convention (camera x right, y down,
+    z forward; gsplat's ``viewmats``); ``c2w_cv = c2w_gl @ GL_TO_CV``.
+    :class:`CameraSet` camera-to-world matrices [C, 4, 4] use the nerfstudio/OpenGL convention: the camera looks along
     its −z axis, +y is up in the image, +x is right. Pixel coordinates (u, v) run right and down
     from the image's top-left corner, pixel centres at half-integers (pixel (i, j) spans
     [j, j+1] × [i, i+1]), as in nerfstudio and gsplat; a camera point (x, y, z) with z < 0 lands
@@ -15,12 +19,163 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import torch
+from torch import Tensor
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+
+DATAPARSER_TRANSFORMS = "dataparser_transforms.json"
+"""The file beside a run's config.yml with the transform and scale nerfstudio's dataparser applied."""
+
+GL_TO_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+"""Right-multiplying a camera-to-world pose by this switches OpenGL ↔ OpenCV camera axes."""
+
+
+@dataclass
+class PinholeCamera:
+    """A pinhole camera in the source model's world frame.
+
+    Attributes:
+        fx: focal length along x, pixels.
+        fy: focal length along y, pixels.
+        cx: principal point x, pixels (pixel centres at j + 0.5).
+        cy: principal point y, pixels.
+        width: image width, pixels.
+        height: image height, pixels.
+        camera_to_world: [4, 4] float64 pose, OpenCV convention.
+        name: a label for reports (file name or camera index).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    camera_to_world: Tensor
+    name: str = field(default="camera")
+
+    def __post_init__(self) -> None:
+        for key in ("fx", "fy"):
+            val = float(getattr(self, key))
+            if not math.isfinite(val) or val <= 0:
+                raise ValueError(f"camera {self.name}: {key} must be a positive finite number, got {val}")
+        for key in ("cx", "cy"):
+            if not math.isfinite(float(getattr(self, key))):
+                raise ValueError(f"camera {self.name}: {key} must be finite, got {getattr(self, key)}")
+        for key in ("width", "height"):
+            val = getattr(self, key)
+            if int(val) != val or int(val) <= 0:
+                raise ValueError(f"camera {self.name}: {key} must be a positive integer, got {val}")
+            setattr(self, key, int(val))
+        c2w = torch.as_tensor(self.camera_to_world, dtype=torch.float64).cpu()
+        if c2w.shape == (3, 4):
+            c2w = torch.cat([c2w, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
+        if c2w.shape != (4, 4):
+            raise ValueError(
+                f"camera {self.name}: camera_to_world must be 4x4 or 3x4, got {tuple(c2w.shape)}"
+            )
+        if not torch.isfinite(c2w).all():
+            raise ValueError(f"camera {self.name}: camera_to_world has non-finite entries")
+        rot = c2w[:3, :3]
+        err = float((rot.T @ rot - torch.eye(3, dtype=torch.float64)).abs().max())
+        if err > 1e-3 or float(torch.linalg.det(rot)) < 0:
+            raise ValueError(
+                f"camera {self.name}: the rotation part of camera_to_world is not a rotation "
+                f"(|RᵀR - I| = {err:.2g}, det = {float(torch.linalg.det(rot)):.3g})"
+            )
+        self.camera_to_world = c2w
+
+    @classmethod
+    def from_pose(
+        cls,
+        camera_to_world: Tensor,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        width: int,
+        height: int,
+        convention: str = "opengl",
+        name: str = "camera",
+    ) -> PinholeCamera:
+        """A camera from a pose in either convention (``"opengl"`` or ``"opencv"``)."""
+        c2w = torch.as_tensor(camera_to_world, dtype=torch.float64).cpu()
+        if c2w.shape == (3, 4):
+            c2w = torch.cat([c2w, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
+        if convention == "opengl":
+            if c2w.shape == (4, 4):
+                c2w = c2w @ GL_TO_CV
+        elif convention != "opencv":
+            raise ValueError(f"camera {name}: convention must be 'opengl' or 'opencv', got {convention!r}")
+        return cls(float(fx), float(fy), float(cx), float(cy), int(width), int(height), c2w, name)
+
+    def world_to_camera(self) -> Tensor:
+        """[4, 4] float64 world-to-camera matrix, OpenCV convention (gsplat's ``viewmats``)."""
+        rot = self.camera_to_world[:3, :3]
+        t = self.camera_to_world[:3, 3]
+        out = torch.eye(4, dtype=torch.float64)
+        out[:3, :3] = rot.T
+        out[:3, 3] = -rot.T @ t
+        return out
+
+    def intrinsics(self) -> Tensor:
+        """[3, 3] float64 intrinsics matrix K."""
+        return torch.tensor(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=torch.float64
+        )
+
+    def project(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Project world points to image coordinates.
+
+        Args:
+            points: [P, 3] world points.
+
+        Returns:
+            uv: [P, 2] image coordinates (x right, y down; pixel (i, j) covers [j, j+1) × [i, i+1)).
+            depth: [P] camera-space z (positive in front of the camera).
+        """
+        w2c = self.world_to_camera().to(points.device, points.dtype)
+        pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+        z = pc[:, 2]
+        safe = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
+        u = self.fx * pc[:, 0] / safe + self.cx
+        v = self.fy * pc[:, 1] / safe + self.cy
+        return torch.stack([u, v], -1), z
+
+    def resized(self, width: int, height: int) -> PinholeCamera:
+        """The same camera for an image of another size (intrinsics scaled per axis)."""
+        sx, sy = width / self.width, height / self.height
+        return replace(
+            self,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=self.cx * sx,
+            cy=self.cy * sy,
+            width=int(width),
+            height=int(height),
+            camera_to_world=self.camera_to_world.clone(),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """This camera in the JSON schema of the module docstring (OpenCV convention, model frame)."""
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
+            "camera_to_world": self.camera_to_world.tolist(),
+            "convention": "opencv",
+            "frame": "model",
+            "name": self.name,
+        }
 
 
 @dataclass
@@ -69,6 +224,20 @@ class CameraSet:
             self.height,
         )
 
+    def camera(self, index: int, name: str | None = None) -> PinholeCamera:
+        """Camera ``index`` of the set as a :class:`PinholeCamera` (its pose turned to OpenCV axes)."""
+        return PinholeCamera.from_pose(
+            torch.from_numpy(self.c2w[index].copy()),
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.width,
+            self.height,
+            convention="opengl",
+            name=f"camera {index}" if name is None else name,
+        )
+
     def transformed(self, transform: np.ndarray, scale: float = 1.0) -> CameraSet:
         """The cameras after a nerfstudio dataparser transform: ``c2w ← T·c2w``, translation ``× scale``.
 
@@ -84,6 +253,30 @@ class CameraSet:
         out = t[None] @ self.c2w
         out[:, :3, 3] *= scale
         return CameraSet(out, self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+
+
+def read_dataparser_transform(config_path: str | os.PathLike) -> tuple[np.ndarray, float] | None:
+    """The transform and scale nerfstudio's dataparser applied to a run's dataset.
+
+    Args:
+        config_path: the run's config.yml; ``dataparser_transforms.json`` is read beside it.
+
+    Returns:
+        (transform [4, 4] float64, scale), or None when the run has no such file.
+
+    Raises:
+        ValueError: the file's transform is not 3x4 or 4x4.
+    """
+    path = Path(config_path).parent / DATAPARSER_TRANSFORMS
+    if not path.is_file():
+        return None
+    meta = json.loads(path.read_text())
+    t = np.asarray(meta["transform"], dtype=np.float64)
+    if t.shape == (3, 4):
+        t = np.concatenate([t, [[0.0, 0.0, 0.0, 1.0]]])
+    if t.shape != (4, 4):
+        raise ValueError(f"{path}: transform must be 3x4 or 4x4, got {t.shape}")
+    return t, float(meta.get("scale", 1.0))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | tuple = (0.0, 1.0, 0.0)) -> np.ndarray:

@@ -7,9 +7,7 @@ Gaussians live in, as nerfstudio does for its own cameras.
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,7 +15,7 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.errors import CageGSError
-from cagegs_ns.eval.cameras import CameraSet
+from cagegs_ns.eval.cameras import CameraSet, read_dataparser_transform
 
 
 def require_cuda(what: str = "rendering") -> torch.device:
@@ -28,15 +26,9 @@ def require_cuda(what: str = "rendering") -> torch.device:
 
 
 def dataparser_transform(config_path: str | os.PathLike) -> tuple[np.ndarray, float]:
-    """(transform [3, 4], scale) of ``dataparser_transforms.json`` next to a run's config (identity if absent)."""
-    path = Path(config_path).parent / "dataparser_transforms.json"
-    if not path.is_file():
-        return np.eye(4)[:3], 1.0
-    meta = json.loads(path.read_text())
-    t = np.asarray(meta["transform"], dtype=np.float64)
-    if t.shape != (3, 4):
-        raise ValueError(f"{path}: transform must be 3x4, got {t.shape}")
-    return t, float(meta.get("scale", 1.0))
+    """(transform [3, 4], scale) of the run's ``dataparser_transforms.json`` (identity if absent)."""
+    found = read_dataparser_transform(config_path)
+    return (np.eye(4)[:3], 1.0) if found is None else (found[0][:3], found[1])
 
 
 def to_run_frame(cameras: CameraSet, config_path: str | os.PathLike) -> CameraSet:

@@ -1,4 +1,6 @@
-"""Pinhole cameras for image targets: from a camera JSON file or from the source run's dataset.
+"""Cameras for image targets: from a camera JSON file or from the source run's dataset.
+
+The camera type itself, :class:`~cagegs_ns.eval.cameras.PinholeCamera`, lives in ``cagegs_ns.eval.cameras``.
 
 Conventions:
     ``PinholeCamera.camera_to_world`` is stored in the **OpenCV** convention (camera x right,
@@ -30,7 +32,6 @@ import json
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,167 +39,27 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.errors import CageGSError
-
-GL_TO_CV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
-"""Right-multiplying a camera-to-world pose by this switches OpenGL ↔ OpenCV camera axes."""
+from cagegs_ns.eval.cameras import (
+    DATAPARSER_TRANSFORMS,
+    GL_TO_CV,
+    PinholeCamera,
+    focal_from_fov,
+    look_at,
+    read_dataparser_transform,
+)
 
 _ALIASES = {"fl_x": "fx", "fl_y": "fy", "w": "width", "h": "height", "transform_matrix": "camera_to_world"}
-
-
-@dataclass
-class PinholeCamera:
-    """A pinhole camera in the source model's world frame.
-
-    Attributes:
-        fx: focal length along x, pixels.
-        fy: focal length along y, pixels.
-        cx: principal point x, pixels (pixel centres at j + 0.5).
-        cy: principal point y, pixels.
-        width: image width, pixels.
-        height: image height, pixels.
-        camera_to_world: [4, 4] float64 pose, OpenCV convention.
-        name: a label for reports (file name or camera index).
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    camera_to_world: Tensor
-    name: str = field(default="camera")
-
-    def __post_init__(self) -> None:
-        for key in ("fx", "fy"):
-            val = float(getattr(self, key))
-            if not math.isfinite(val) or val <= 0:
-                raise ValueError(f"camera {self.name}: {key} must be a positive finite number, got {val}")
-        for key in ("cx", "cy"):
-            if not math.isfinite(float(getattr(self, key))):
-                raise ValueError(f"camera {self.name}: {key} must be finite, got {getattr(self, key)}")
-        for key in ("width", "height"):
-            val = getattr(self, key)
-            if int(val) != val or int(val) <= 0:
-                raise ValueError(f"camera {self.name}: {key} must be a positive integer, got {val}")
-            setattr(self, key, int(val))
-        c2w = torch.as_tensor(self.camera_to_world, dtype=torch.float64).cpu()
-        if c2w.shape == (3, 4):
-            c2w = torch.cat([c2w, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
-        if c2w.shape != (4, 4):
-            raise ValueError(
-                f"camera {self.name}: camera_to_world must be 4x4 or 3x4, got {tuple(c2w.shape)}"
-            )
-        if not torch.isfinite(c2w).all():
-            raise ValueError(f"camera {self.name}: camera_to_world has non-finite entries")
-        rot = c2w[:3, :3]
-        err = float((rot.T @ rot - torch.eye(3, dtype=torch.float64)).abs().max())
-        if err > 1e-3 or float(torch.linalg.det(rot)) < 0:
-            raise ValueError(
-                f"camera {self.name}: the rotation part of camera_to_world is not a rotation "
-                f"(|RᵀR - I| = {err:.2g}, det = {float(torch.linalg.det(rot)):.3g})"
-            )
-        self.camera_to_world = c2w
-
-    @classmethod
-    def from_pose(
-        cls,
-        camera_to_world: Tensor,
-        fx: float,
-        fy: float,
-        cx: float,
-        cy: float,
-        width: int,
-        height: int,
-        convention: str = "opengl",
-        name: str = "camera",
-    ) -> PinholeCamera:
-        """A camera from a pose in either convention (``"opengl"`` or ``"opencv"``)."""
-        c2w = torch.as_tensor(camera_to_world, dtype=torch.float64).cpu()
-        if c2w.shape == (3, 4):
-            c2w = torch.cat([c2w, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
-        if convention == "opengl":
-            if c2w.shape == (4, 4):
-                c2w = c2w @ GL_TO_CV
-        elif convention != "opencv":
-            raise ValueError(f"camera {name}: convention must be 'opengl' or 'opencv', got {convention!r}")
-        return cls(float(fx), float(fy), float(cx), float(cy), int(width), int(height), c2w, name)
-
-    def world_to_camera(self) -> Tensor:
-        """[4, 4] float64 world-to-camera matrix, OpenCV convention (gsplat's ``viewmats``)."""
-        rot = self.camera_to_world[:3, :3]
-        t = self.camera_to_world[:3, 3]
-        out = torch.eye(4, dtype=torch.float64)
-        out[:3, :3] = rot.T
-        out[:3, 3] = -rot.T @ t
-        return out
-
-    def intrinsics(self) -> Tensor:
-        """[3, 3] float64 intrinsics matrix K."""
-        return torch.tensor(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=torch.float64
-        )
-
-    def project(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """Project world points to image coordinates.
-
-        Args:
-            points: [P, 3] world points.
-
-        Returns:
-            uv: [P, 2] image coordinates (x right, y down; pixel (i, j) covers [j, j+1) × [i, i+1)).
-            depth: [P] camera-space z (positive in front of the camera).
-        """
-        w2c = self.world_to_camera().to(points.device, points.dtype)
-        pc = points @ w2c[:3, :3].T + w2c[:3, 3]
-        z = pc[:, 2]
-        safe = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
-        u = self.fx * pc[:, 0] / safe + self.cx
-        v = self.fy * pc[:, 1] / safe + self.cy
-        return torch.stack([u, v], -1), z
-
-    def resized(self, width: int, height: int) -> PinholeCamera:
-        """The same camera for an image of another size (intrinsics scaled per axis)."""
-        sx, sy = width / self.width, height / self.height
-        return replace(
-            self,
-            fx=self.fx * sx,
-            fy=self.fy * sy,
-            cx=self.cx * sx,
-            cy=self.cy * sy,
-            width=int(width),
-            height=int(height),
-            camera_to_world=self.camera_to_world.clone(),
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        """This camera in the JSON schema of the module docstring (OpenCV convention, model frame)."""
-        return {
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-            "width": self.width,
-            "height": self.height,
-            "camera_to_world": self.camera_to_world.tolist(),
-            "convention": "opencv",
-            "frame": "model",
-            "name": self.name,
-        }
 
 
 def _dataparser_transform(run_config: Path | None, where: str) -> tuple[Tensor, float]:
     """(transform [4, 4], scale) from ``dataparser_transforms.json`` beside a run's config.yml."""
     if run_config is None:
         raise CageGSError(f"{where}: frame 'dataset' needs the source run (its dataparser_transforms.json)")
-    path = Path(run_config).parent / "dataparser_transforms.json"
-    if not path.is_file():
+    found = read_dataparser_transform(run_config)
+    if found is None:
+        path = Path(run_config).parent / DATAPARSER_TRANSFORMS
         raise CageGSError(f"{where}: frame 'dataset' needs {path}, which does not exist")
-    data = json.loads(path.read_text())
-    tf = torch.as_tensor(data["transform"], dtype=torch.float64)
-    if tf.shape == (3, 4):
-        tf = torch.cat([tf, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
-    return tf, float(data["scale"])
+    return torch.from_numpy(found[0]), found[1]
 
 
 def camera_from_dict(
@@ -385,19 +246,12 @@ def look_at_camera(
         height: image height in pixels.
         name: label.
     """
-    eye_t = torch.as_tensor(eye, dtype=torch.float64)
-    fwd = torch.as_tensor(target, dtype=torch.float64) - eye_t
-    if float(fwd.norm()) == 0:
-        raise ValueError("look_at_camera: eye and target coincide")
-    fwd = fwd / fwd.norm()
-    right = torch.linalg.cross(fwd, torch.as_tensor(up, dtype=torch.float64))
-    if float(right.norm()) < 1e-9:
-        raise ValueError("look_at_camera: up is parallel to the viewing direction")
-    right = right / right.norm()
-    down = torch.linalg.cross(fwd, right)
-    c2w = torch.eye(4, dtype=torch.float64)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, fwd, eye_t
-    focal = 0.5 * width / math.tan(math.radians(fov_deg) / 2)
+    as_np = [torch.as_tensor(v, dtype=torch.float64).numpy() for v in (eye, target, up)]
+    try:
+        c2w = torch.from_numpy(look_at(*as_np)) @ GL_TO_CV
+    except ValueError as e:
+        raise ValueError(f"look_at_camera: {e}") from None
+    focal = focal_from_fov(fov_deg, width)
     return PinholeCamera(focal, focal, width / 2, height / 2, width, height, c2w, name)
 
 
