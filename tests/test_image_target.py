@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
 from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.camera import (
@@ -66,14 +67,7 @@ def _blob_splats(n: int = 200, seed: int = 0, scale: float = 0.06) -> Splats:
 
 def _known_map(verts: torch.Tensor) -> torch.Tensor:
     """Stretch along y, bend x with height, taper z: smooth and non-affine."""
-    lo, hi = verts.amin(0), verts.amax(0)
-    c, s = (lo + hi) / 2, float((hi - lo).max() / 2)
-    x = (verts - c) / s
-    y = x.clone()
-    y[:, 1] = x[:, 1] * 1.25
-    y[:, 0] = x[:, 0] + 0.15 * (x[:, 1] + 1) ** 2 - 0.15
-    y[:, 2] = x[:, 2] * (1 - 0.15 * x[:, 1])
-    return y * s + c
+    return known_cage_map(verts, axis=1, bend_axis=0, stretch=1.25, bend=0.15, taper=-0.15, bend_offset=1.0)
 
 
 def test_importing_image_and_proxy_modules_stays_light():

@@ -38,6 +38,7 @@ REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from cagegs_ns.cage.known_map import known_cage_map as known_map  # noqa: E402
 from cagegs_ns.eval.cameras import CameraSet, framing_distance, orbit_cameras, write_transforms  # noqa: E402
 from cagegs_ns.eval.mesh_render import (  # noqa: E402
     MeshRenderer,
@@ -137,44 +138,6 @@ def write_dataset(
 # --------------------------------------------------------------------------------------------------
 # stage 2: the known cage map
 # --------------------------------------------------------------------------------------------------
-
-
-def known_map(
-    verts: torch.Tensor,
-    axis: int = 0,
-    up: int = 1,
-    stretch: float = 1.3,
-    bend: float = 0.3,
-    taper: float = 0.25,
-) -> torch.Tensor:
-    """A smooth map of cage vertices: stretch along ``axis``, bend towards ``up``, taper the third axis.
-
-    In the cage's normalised frame (bbox centre c, largest half-extent h, x̂ = (v − c)/h):
-    x̂_axis' = stretch·x̂_axis, x̂_up' = x̂_up + bend·x̂_axis², x̂_side' = x̂_side·(1 + taper·x̂_axis).
-
-    Args:
-        verts: [V, 3] cage vertices.
-        axis: index of the stretched axis.
-        up: index of the bend direction (≠ axis).
-        stretch: stretch factor.
-        bend: bend amount.
-        taper: taper amount.
-
-    Returns:
-        [V, 3] deformed vertices (float64).
-    """
-    if axis == up:
-        raise ValueError("axis and up must differ")
-    side = 3 - axis - up
-    v = verts.to(torch.float64)
-    lo, hi = v.amin(0), v.amax(0)
-    c, h = 0.5 * (lo + hi), float(0.5 * (hi - lo).max())
-    x = (v - c) / h
-    y = x.clone()
-    y[:, axis] = stretch * x[:, axis]
-    y[:, up] = x[:, up] + bend * x[:, axis] ** 2
-    y[:, side] = x[:, side] * (1.0 + taper * x[:, axis])
-    return y * h + c
 
 
 def make_cages(

@@ -16,25 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
 from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
 from cagegs_ns.io.mesh import write_obj
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
-
-
-def known_map(
-    verts: torch.Tensor, center: torch.Tensor, scale: float, up: int, stretch: float
-) -> torch.Tensor:
-    """Stretch along ``up`` by ``stretch``, bend the other first axis quadratically, taper the third."""
-    a = (up + 1) % 3
-    b = (up + 2) % 3
-    x = (verts - center) / scale
-    y = x.clone()
-    y[:, up] = x[:, up] * stretch
-    y[:, a] = x[:, a] + 0.25 * (x[:, up] + 1.0) ** 2 - 0.25
-    y[:, b] = x[:, b] * (1.0 - 0.2 * x[:, up])
-    return y * scale + center
 
 
 def main() -> None:
@@ -57,9 +44,10 @@ def main() -> None:
     r = (pts - c).norm(dim=1)
     core = pts[r <= torch.quantile(r, 0.995)]
     cage_s = fit_template(icosphere(42), core, margin=0.1)
-    lo, hi = cage_s.verts.amin(0), cage_s.verts.amax(0)
-    center, scale = (lo + hi) / 2, float((hi - lo).max() / 2)
-    cage_d = Cage(known_map(cage_s.verts, center, scale, up, args.stretch), cage_s.faces)
+    cage_d = Cage(
+        known_cage_map(cage_s.verts, up, (up + 1) % 3, args.stretch, bend=0.25, taper=-0.2, bend_offset=1.0),
+        cage_s.faces,
+    )
     phi, w = mean_value_coordinates_chunked(core, cage_s.verts, cage_s.faces)
     target = (phi @ cage_d.verts).float().numpy()
     write_obj(args.out / "known_source_cage.obj", cage_s.verts, cage_s.faces)

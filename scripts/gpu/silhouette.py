@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
 from cagegs_ns.image.camera import PinholeCamera, cameras_from_run, orbit_cameras
 from cagegs_ns.image.fit import SilhouetteFitConfig, cage_scale, relative_cage_error, render_silhouettes
@@ -35,19 +36,6 @@ from cagegs_ns.image.target import resolve_image_or_text_target, run_silhouette_
 from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
 from cagegs_ns.io.mesh import write_obj
 from cagegs_ns.types import Cage
-
-
-def known_map(
-    verts: torch.Tensor, center: torch.Tensor, scale: float, up: int, stretch: float
-) -> torch.Tensor:
-    """Stretch along ``up``, bend the next axis quadratically, taper the third (known_target.py's map)."""
-    a, b = (up + 1) % 3, (up + 2) % 3
-    x = (verts - center) / scale
-    y = x.clone()
-    y[:, up] = x[:, up] * stretch
-    y[:, a] = x[:, a] + 0.25 * (x[:, up] + 1.0) ** 2 - 0.25
-    y[:, b] = x[:, b] * (1.0 - 0.2 * x[:, up])
-    return y * scale + center
 
 
 def _sync() -> None:
@@ -135,8 +123,13 @@ def main() -> None:
     times["load"] = time.perf_counter() - t0
     cage_src = fit_template(icosphere(42), source_cage_points(splats), margin=0.1)
     lo, hi = cage_src.verts.amin(0), cage_src.verts.amax(0)
-    center, scale = (lo + hi) / 2, float((hi - lo).max() / 2)
-    cage_true = Cage(known_map(cage_src.verts, center, scale, up, args.stretch), cage_src.faces)
+    scale = float((hi - lo).max() / 2)
+    cage_true = Cage(
+        known_cage_map(
+            cage_src.verts, up, (up + 1) % 3, args.stretch, bend=0.25, taper=-0.2, bend_offset=1.0
+        ),
+        cage_src.faces,
+    )
     write_obj(out_dir / "cage_source.obj", cage_src.verts, cage_src.faces)
     write_obj(out_dir / "cage_known.obj", cage_true.verts, cage_true.faces)
 
