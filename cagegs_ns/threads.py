@@ -7,6 +7,11 @@ busy right now (the larger of the 1-minute load average and the number of other 
 this instant, scaled from the whole machine to this process's CPUs), rounded, at least 1. When
 ``OMP_NUM_THREADS`` is set to a positive integer, ``None`` keeps it: the user chose already.
 
+A count chosen by ``None`` is revised during long CPU loops (:func:`adapt_threads`, called by cage
+learning every few steps) from the other runnable threads at that instant, so a job that starts
+beside ours later is met too. A given count is never changed: results are bitwise reproducible at
+a fixed count, and only there (the order of parallel sums depends on the count).
+
 Why it matters: cage learning runs thousands of small parallel regions a step, and each one waits
 for its slowest thread. On cores that another process also uses, a thread that is switched out
 holds up all the others, so two threads on two shared cores can be an order of magnitude slower
@@ -26,6 +31,9 @@ import torch
 
 _PROC = Path("/proc")
 _CGROUP = Path("/sys/fs/cgroup")
+
+_AUTO: dict[str, int] = {}
+"""While the count in effect was chosen by ``configure_threads(None)``: its usable CPUs (``cpus``)."""
 
 
 @dataclass(frozen=True)
@@ -197,4 +205,24 @@ def configure_threads(threads: int | None = None) -> int:
     choice = thread_choice(threads)
     if torch.get_num_threads() != choice.threads:
         torch.set_num_threads(choice.threads)
+    _AUTO.clear()
+    if threads is None and choice.busy is not None:
+        _AUTO["cpus"] = choice.cpus
     return torch.get_num_threads()
+
+
+def adapt_threads() -> int:
+    """Re-chooses a count that ``configure_threads(None)`` chose, from the other runnable threads right
+    now (the load average would count this job's own work), and returns the count in effect. A count
+    given explicitly, or set outside :func:`configure_threads`, is left as it is.
+    """
+    cpus = _AUTO.get("cpus")
+    if cpus is None:
+        return torch.get_num_threads()
+    others = running_others(samples=3, interval_s=0.002)
+    if others is None:
+        return torch.get_num_threads()
+    count = choose_threads(cpus, others, os.cpu_count())
+    if count != torch.get_num_threads():
+        torch.set_num_threads(count)
+    return count

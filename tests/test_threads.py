@@ -145,3 +145,19 @@ def test_machine_busy_takes_the_larger_of_load_and_running(monkeypatch):
     monkeypatch.setattr(T.os, "getloadavg", lambda: (3.0, 2.0, 1.0))
     monkeypatch.setattr(T, "running_others", lambda: 0.0)
     assert T.machine_busy() == 3.0
+
+
+def test_adapt_revises_only_a_chosen_count(monkeypatch, no_env, restore_threads):
+    _mock_machine(monkeypatch, cpus=2, busy=0.0)
+    others = {"now": 0.0}
+    monkeypatch.setattr(T, "running_others", lambda **kw: others["now"])
+    assert T.configure_threads(None) == 2
+    others["now"] = 2.0  # a job started beside ours
+    assert T.adapt_threads() == 1
+    assert torch.get_num_threads() == 1
+    others["now"] = 0.0  # and ended
+    assert T.adapt_threads() == 2
+    T.configure_threads(2)  # given: never revised
+    others["now"] = 4.0
+    assert T.adapt_threads() == 2
+    assert torch.get_num_threads() == 2

@@ -21,6 +21,7 @@ from cagegs_ns.cage.network import CageNetwork
 from cagegs_ns.cage.template import fit_template, resolve_template
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
+from cagegs_ns.threads import adapt_threads
 from cagegs_ns.types import Cage
 
 
@@ -234,6 +235,15 @@ class _LossLog:
         )
 
 
+ADAPT_EVERY = 20
+"""CPU steps between revisions of a thread count chosen from the load (:func:`cagegs_ns.threads.adapt_threads`)."""
+
+
+def _adapt(device: torch.device, step: int) -> None:
+    if device.type == "cpu" and step % ADAPT_EVERY == 0:
+        adapt_threads()
+
+
 GRAPH_WARMUP = 3
 """Eager steps of a stage (on a side stream) before its step is captured as a CUDA graph."""
 
@@ -416,6 +426,7 @@ def _refine_deformed_cage(
 
     stepper = _Stepper(step_fn, inputs, lambda: optim.zero_grad(set_to_none=True), use_graph, "refine")
     for step in range(cfg.refine_steps):
+        _adapt(device, step)
         for g in optim.param_groups:  # the first stage's schedule
             _set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
         log.add(names, stepper({"bi": batches_s[step], "ti": batches_t[step]}))
@@ -570,6 +581,7 @@ def learn_cages(
         task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
         log = _LossLog(history, bar, task)
         for step in range(cfg.num_steps):
+            _adapt(device, step)
             frac = step / max(1, cfg.num_steps)
             decay = _lr_decay(cfg, frac)
             frozen = step < warmup_steps
