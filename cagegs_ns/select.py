@@ -660,6 +660,11 @@ def select_object(
         "object": n_move,
         "untouched_outside_box": n - n_in,
         "support_plane": None if plane is None else plane.as_json(),
+        "object_height": float(
+            (m64[moving] @ frame.rotation[:, 1]).max() - (m64[moving] @ frame.rotation[:, 1]).min()
+        )
+        if plane is None
+        else float(plane.height(m64[moving]).max()),
         "spacing_box": box_spacing,
         "spacing_model": model_spacing,
         "box_faces_cut": [c for c, _, _ in cut_faces],
@@ -956,3 +961,57 @@ def deform_scene(
         "fade_widths": widths,
     }
     return SceneDeformation(out, all_mu, all_jac, stats)
+
+
+def place_cages(selection: Selection, samples: Tensor, cage_src, cage_dst, settings: SelectionSettings):
+    """The deformed cage placed on the support: :func:`pin_base` when the box has a support plane
+    and ``settings.base`` is ``"pin"``; otherwise the cage as it is.
+
+    Args:
+        selection: from :func:`select_object`.
+        samples: [P, 3] the object's samples (model frame) the cage was made for.
+        cage_src, cage_dst: the cage pair in the model frame.
+        settings: the base policy.
+
+    Returns:
+        (deformed cage, the report's ``base`` entry).
+    """
+    if selection.plane is None or settings.base != "pin":
+        why = "no support plane" if selection.plane is None else "--base free"
+        return cage_dst, {"pinned": False, "why": why}
+    pinned, pin = pin_base(cage_src, cage_dst, samples, selection.up)
+    return pinned, {
+        "pinned": True,
+        "shift_along_up": pin.shift,
+        "lowest_height_source": pin.source_base - selection.plane.offset,
+        "lowest_height_unpinned": pin.deformed_base_unpinned - selection.plane.offset,
+    }
+
+
+def buffers_of(box: Box) -> dict[str, Tensor]:
+    """The box as the viewer's ``cage_obb_center/rotation/scale`` values ([3] each; rotation as
+    roll-pitch-yaw radians, nerfstudio's convention)."""
+    return {
+        "center": torch.tensor(box.center, dtype=torch.float64),
+        "rotation": torch.tensor(box.rotation, dtype=torch.float64),
+        "scale": torch.tensor(box.scale, dtype=torch.float64),
+    }
+
+
+def lowest_point_report(source_means: Tensor, deformed_means: Tensor, selection: Selection) -> dict[str, Any]:
+    """Heights above the support (or along up) of the object's lowest Gaussian before and after, and
+    the largest displacement of a support Gaussian (0 when nothing under the object moved)."""
+    moving = selection.moving.to(source_means.device)
+    up = selection.up.to(source_means.device)
+    offset = selection.plane.offset if selection.plane is not None else 0.0
+    before = source_means.detach().to(torch.float64) @ up - offset
+    after = deformed_means.detach().to(torch.float64) @ up - offset
+    support = selection.support.to(source_means.device)
+    moved = (deformed_means.detach().to(torch.float64) - source_means.detach().to(torch.float64)).norm(dim=1)
+    return {
+        "object_lowest_before": float(before[moving].min()),
+        "object_lowest_after": float(after[moving].min()),
+        "object_top_before": float(before[moving].max()),
+        "object_top_after": float(after[moving].max()),
+        "support_max_displacement": float(moved[support].max()) if bool(support.any()) else 0.0,
+    }

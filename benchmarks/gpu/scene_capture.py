@@ -1,0 +1,382 @@
+"""Helpers of ``scene_capture.sh``: find an object's box in a trained capture, squash a cage, check
+and render the deformed runs.
+
+Usage (each prints what it did; see scene_capture.sh for the whole sequence):
+    python benchmarks/gpu/scene_capture.py find-box RUN/config.yml DATA OUT/box.json [--pick round]
+    python benchmarks/gpu/scene_capture.py squash-cage CAGE.obj BOX.json OUT.obj [--up 0.6 --wide 1.25]
+    python benchmarks/gpu/scene_capture.py check SRC/config.yml BOX.json OUT.json --run label=config.yml ...
+    python benchmarks/gpu/scene_capture.py render BOX.json OUT_PREFIX --run label=config.yml ... (CUDA)
+
+The box is found in the model's frame (the frame of the checkpoint's means, i.e. the dataparser's
+transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), as follows:
+
+1. the training cameras' poses (transforms.json) are brought into the model frame with the run's
+   ``dataparser_transforms.json`` (c2w' = transform @ c2w, translation x scale); the point closest
+   to all their optical axes (least squares) is where the capture looks;
+2. opaque Gaussians (sigmoid(opacity) > 0.5) within 0.6 x the median camera distance of it are the
+   neighbourhood; its support plane is found like ``ns-cage-deform`` does (RANSAC on a dense layer,
+   normal within 30° of +z, nerfstudio's up);
+3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
+   clusters of at least 300 Gaussians are objects; ``--pick round`` takes the one whose footprint is
+   most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
+4. the box: z along the plane normal, x along the cluster's main horizontal axis, 1.4 x the cluster's
+   horizontal extent, from 0.25 x its height under the support plane to 0.25 x its height above its
+   top; written as ``--obb-center/--obb-rotation/--obb-scale`` values (rotation as roll-pitch-yaw).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cagegs_ns.select import AxisBox, OrientedBox, fit_support_plane, matrix_to_rpy
+
+
+def _ckpt_splats(config: Path):
+    from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+
+    _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(config))
+    return splats
+
+
+def model_frame_cameras(run_dir: Path, data: Path) -> np.ndarray:
+    """[C, 4, 4] camera-to-world matrices of transforms.json in the model's frame."""
+    meta = json.loads((data / "transforms.json").read_text())
+    dp = json.loads((run_dir / "dataparser_transforms.json").read_text())
+    t = np.eye(4)
+    t[:3, :4] = np.asarray(dp["transform"], dtype=np.float64)
+    out = []
+    for frame in meta["frames"]:
+        c2w = t @ np.asarray(frame["transform_matrix"], dtype=np.float64)
+        c2w[:3, 3] *= float(dp["scale"])
+        out.append(c2w)
+    return np.stack(out)
+
+
+def look_at_point(c2w: np.ndarray) -> np.ndarray:
+    """The point closest (least squares) to every camera's optical axis (OpenGL: looks along -z)."""
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for m in c2w:
+        d = -m[:3, 2] / np.linalg.norm(m[:3, 2])
+        p = np.eye(3) - np.outer(d, d)
+        a += p
+        b += p @ m[:3, 3]
+    return np.linalg.solve(a, b)
+
+
+def _clusters(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    dist, _ = tree.query(points, k=k + 1)
+    eps = factor * float(np.median(dist[:, k]))
+    pairs = tree.query_pairs(eps, output_type="ndarray")
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return labels
+
+
+def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
+    """The box of one object on the capture's support (see the module docstring)."""
+    centre = look_at_point(c2w)
+    radius = 0.6 * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+    opaque = 1.0 / (1.0 + np.exp(-opac_logit)) > 0.5
+    near = opaque & (np.linalg.norm(means - centre, axis=1) < radius) & np.isfinite(means).all(1)
+    pts = means[near]
+    if len(pts) < 500:
+        raise SystemExit(f"only {len(pts)} opaque Gaussians within {radius:.3g} of the look-at point")
+    region = AxisBox(tuple(pts.min(0) - 1e-6), tuple(pts.max(0) + 1e-6))
+    plane = fit_support_plane(torch.from_numpy(pts), region, up="z", threshold=0.005)
+    if plane is None:
+        raise SystemExit("no support plane near the look-at point")
+    n = plane.normal.numpy()
+    h = pts @ n - plane.offset
+    above = pts[(h > 2 * plane.tolerance) & (h < 0.5 * radius)]
+    labels = _clusters(above)
+    ids, counts = np.unique(labels, return_counts=True)
+    objects = [i for i, c in zip(ids, counts, strict=True) if c >= 300]
+    if not objects:
+        raise SystemExit("no object cluster above the support plane")
+    # the frame: z = plane normal, x along a horizontal axis
+    ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    ex = ref - (ref @ n) * n
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(n, ex)
+    described = []
+    for i in objects:
+        c = above[labels == i]
+        uv = np.stack([c @ ex, c @ ey], 1)
+        cov = np.cov((uv - uv.mean(0)).T)
+        evals, evecs = np.linalg.eigh(cov)
+        described.append(
+            {
+                "id": int(i),
+                "count": int(len(c)),
+                "elongation": float(math.sqrt(evals[1] / max(evals[0], 1e-30))),
+                "axis": evecs[:, 1],
+                "points": c,
+                "distance": float(np.linalg.norm(c.mean(0) - centre)),
+            }
+        )
+    if pick == "largest":
+        chosen = max(described, key=lambda d: d["count"])
+    elif pick == "elongated":
+        chosen = max(described, key=lambda d: d["elongation"])
+    else:
+        chosen = min(described, key=lambda d: d["elongation"])
+    ax = chosen["axis"][0] * ex + chosen["axis"][1] * ey
+    ax /= np.linalg.norm(ax)
+    rot = np.stack([ax, np.cross(n, ax), n], 1)
+    c = chosen["points"]
+    local = c @ rot
+    lo, hi = local.min(0), local.max(0)
+    height = hi[2] - plane.offset
+    lo_z = plane.offset - 0.25 * height
+    hi_z = hi[2] + 0.25 * height
+    mid_xy = 0.5 * (lo[:2] + hi[:2])
+    size_xy = 1.4 * (hi[:2] - lo[:2])
+    centre_local = np.array([mid_xy[0], mid_xy[1], 0.5 * (lo_z + hi_z)])
+    box = {
+        "center": (rot @ centre_local).tolist(),
+        "rotation": list(matrix_to_rpy(rot)),
+        "scale": [float(size_xy[0]), float(size_xy[1]), float(hi_z - lo_z)],
+    }
+    check = OrientedBox.from_flags(box["center"], box["rotation"], box["scale"]).rotation_matrix.numpy()
+    assert np.allclose(check, rot, atol=1e-9), "rpy round trip"
+    return {
+        **box,
+        "flags": OrientedBox.from_flags(box["center"], box["rotation"], box["scale"]).describe(),
+        "look_at": centre.tolist(),
+        "support_plane": plane.as_json(),
+        "object_height": float(height),
+        "picked": {k: v for k, v in chosen.items() if k in ("id", "count", "elongation", "distance")},
+        "clusters": [
+            {k: v for k, v in d.items() if k in ("id", "count", "elongation", "distance")} for d in described
+        ],
+    }
+
+
+def cmd_find_box(args) -> None:
+    config = Path(args.config)
+    splats = _ckpt_splats(config)
+    c2w = model_frame_cameras(config.parent, Path(args.data))
+    res = find_box(splats.means.double().numpy(), splats.opacities[:, 0].double().numpy(), c2w, args.pick)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(res["flags"])
+
+
+def cmd_squash_cage(args) -> None:
+    """The source cage scaled about the support point under the box centre: ``--up`` along the
+    support normal, ``--wide`` across it (a manual edit that keeps the base on the support)."""
+    from cagegs_ns.io.atomic import atomic_write_text
+    from cagegs_ns.io.mesh import obj_text, read_cage
+
+    box = json.loads(Path(args.box).read_text())
+    cage = read_cage(args.cage)
+    n = torch.tensor(box["support_plane"]["normal"], dtype=torch.float64)
+    c = torch.tensor(box["center"], dtype=torch.float64)
+    base = c - (c @ n - box["support_plane"]["offset"]) * n
+    v = cage.verts.to(torch.float64) - base
+    along = (v @ n)[:, None] * n
+    squashed = base + args.up * along + args.wide * (v - along)
+    atomic_write_text(Path(args.out), obj_text(squashed, cage.faces, header="source cage squashed"))
+    print(f"wrote {args.out}: x{args.up} along the support normal, x{args.wide} across")
+
+
+def _runs(specs: list[str]) -> list[tuple[str, Path]]:
+    return [(s.split("=", 1)[0], Path(s.split("=", 1)[1])) for s in specs]
+
+
+def cmd_check(args) -> None:
+    """Numbers of each deformed run against the source: outside-box Gaussians bitwise equal, the
+    support layer's and the object's lowest point's displacement (fractions of the box height)."""
+    box_json = json.loads(Path(args.box).read_text())
+    box = OrientedBox.from_flags(box_json["center"], box_json["rotation"], box_json["scale"])
+    src = _ckpt_splats(Path(args.source))
+    n = torch.tensor(box_json["support_plane"]["normal"], dtype=torch.float64)
+    off = box_json["support_plane"]["offset"]
+    tol = box_json["support_plane"]["tolerance"]
+    inside = box.within(src.means)
+    h_src = src.means.double() @ n - off
+    support = inside & (h_src <= tol)
+    obj = inside & (h_src > tol)
+    height = float(box.size[2])
+    out = {"box": box_json["flags"], "in_box": int(inside.sum()), "support": int(support.sum()), "runs": {}}
+    for label, cfg in _runs(args.run):
+        d = _ckpt_splats(cfg)
+        same = all(
+            torch.equal(getattr(d, k)[~inside], getattr(src, k)[~inside])
+            for k in src.as_dict()
+            if k != "opacities"
+        ) and torch.equal(d.opacities[~inside], src.opacities[~inside])
+        moved = (d.means.double() - src.means.double()).norm(dim=1)
+        h_d = d.means.double() @ n - off
+        out["runs"][label] = {
+            "num_gaussians": d.num,
+            "outside_box_bitwise_equal": bool(same),
+            "support_max_displacement_over_box_height": float(moved[support].max()) / height
+            if bool(support.any())
+            else 0.0,
+            "object_lowest_before": float(h_src[obj].min()),
+            "object_lowest_after": float(h_d[obj].min()),
+            "object_lowest_moved_over_box_height": abs(float(h_d[obj].min() - h_src[obj].min())) / height,
+            "object_height_before": float(h_src[obj].max()),
+            "object_height_after": float(h_d[obj].max()),
+        }
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(json.dumps(out, indent=2))
+
+
+def _project(cam, pts: np.ndarray) -> np.ndarray:
+    """Pixel (x, y) of world points in a nerfstudio camera (OpenGL camera axes)."""
+    c2w = cam.camera_to_worlds[0].cpu().numpy().astype(np.float64)
+    rot, t = c2w[:3, :3], c2w[:3, 3]
+    pc = (pts - t) @ rot
+    z = -pc[:, 2]
+    fx, fy = float(cam.fx[0, 0]), float(cam.fy[0, 0])
+    cx, cy = float(cam.cx[0, 0]), float(cam.cy[0, 0])
+    return np.stack([fx * pc[:, 0] / z + cx, -fy * pc[:, 1] / z + cy], 1)
+
+
+def zoom_window(xy: np.ndarray, width: int, height: int, min_side: int = 48) -> tuple[int, int, int, int]:
+    """A square crop (x0, y0, x1, y1) holding the projected points xy, clipped to the image."""
+    lo, hi = xy.min(0), xy.max(0)
+    side = int(max(min_side, 1.3 * float((hi - lo).max())))
+    side = min(side, width, height)
+    cx, cy = (lo + hi) / 2
+    x0 = int(min(max(0, cx - side / 2), width - side))
+    y0 = int(min(max(0, cy - side / 2), height - side))
+    return x0, y0, x0 + side, y0 + side
+
+
+def pick_cameras(cams, centre: np.ndarray, count: int = 3) -> list[int]:
+    """Training cameras that see ``centre`` nearest the image centre, spread in azimuth."""
+    scores = []
+    for i in range(len(cams)):
+        cam = cams[i : i + 1]
+        xy = _project(cam, centre[None])[0]
+        w, h = float(cam.width[0, 0]), float(cam.height[0, 0])
+        off = np.hypot(xy[0] / w - 0.5, xy[1] / h - 0.5)
+        pos = cam.camera_to_worlds[0, :3, 3].cpu().numpy()
+        az = math.atan2(pos[1] - centre[1], pos[0] - centre[0])
+        scores.append((off, az, i))
+    good = sorted(s for s in scores if s[0] < 0.3) or sorted(scores)
+    chosen: list[tuple[float, float, int]] = []
+    for s in good:
+        if all(abs(math.remainder(s[1] - c[1], 2 * math.pi)) > 2 * math.pi / (count + 2) for c in chosen):
+            chosen.append(s)
+        if len(chosen) == count:
+            break
+    return [c[2] for c in chosen] or [good[0][2]]
+
+
+def cmd_render(args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cagegs_ns.io.checkpoint import eval_setup_any_run
+
+    box = json.loads(Path(args.box).read_text())
+    obb = OrientedBox.from_flags(box["center"], box["rotation"], box["scale"])
+    n = np.asarray(box["support_plane"]["normal"])
+    c = np.asarray(box["center"])
+    base = c - (c @ n - box["support_plane"]["offset"]) * n
+    rot = obb.rotation_matrix.numpy()
+    half = obb.size.numpy() / 2
+    corners = np.array([[sx, sy, 0.0] for sx in (-1, 1) for sy in (-1, 1)]) * half
+    contact = base + corners @ rot.T * 0.8  # the footprint on the support
+    top = contact + n * box["object_height"]
+    region = np.concatenate([contact, top])
+    runs = _runs(args.run)
+    images: dict[str, list[np.ndarray]] = {}
+    cams_used: list[int] = []
+    windows = []
+    for label, cfg in runs:
+        _, pipeline, _, _ = eval_setup_any_run(cfg, test_mode="inference")
+        pipeline.model.eval()
+        cams = pipeline.datamanager.train_dataset.cameras
+        if not cams_used:
+            cams_used = pick_cameras(cams, base + 0.5 * box["object_height"] * n)
+            for i in cams_used:
+                cam = cams[i : i + 1]
+                windows.append(
+                    zoom_window(_project(cam, region), int(cam.width[0, 0]), int(cam.height[0, 0]))
+                )
+        out = []
+        with torch.no_grad():
+            for i in cams_used:
+                cam = cams[i : i + 1].to(pipeline.model.device)
+                out.append(pipeline.model.get_outputs_for_camera(cam)["rgb"].clamp(0, 1).cpu().numpy())
+        images[label] = out
+        del pipeline
+        torch.cuda.empty_cache()
+    labels = [lb for lb, _ in runs]
+    for kind in ("full", "zoom"):
+        fig, axes = plt.subplots(
+            len(cams_used), len(labels), figsize=(3.2 * len(labels), 3.4 * len(cams_used))
+        )
+        axes = np.atleast_2d(axes).reshape(len(cams_used), len(labels))
+        for r, cam_i in enumerate(cams_used):
+            x0, y0, x1, y1 = windows[r]
+            for col, lb in enumerate(labels):
+                img = images[lb][r]
+                ax = axes[r, col]
+                if kind == "zoom":
+                    ax.imshow(img[y0:y1, x0:x1], interpolation="nearest")
+                else:
+                    ax.imshow(img)
+                    ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="yellow", lw=1))
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if r == 0:
+                    ax.set_title(lb)
+                if col == 0:
+                    ax.set_ylabel(f"train camera {cam_i}")
+        fig.tight_layout()
+        fig.savefig(f"{args.out_prefix}_{kind}.png", dpi=110)
+        plt.close(fig)
+    print(f"rendered cameras {cams_used} of {labels}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("find-box")
+    p.add_argument("config")
+    p.add_argument("data")
+    p.add_argument("out")
+    p.add_argument("--pick", choices=["round", "elongated", "largest"], default="round")
+    p = sub.add_parser("squash-cage")
+    p.add_argument("cage")
+    p.add_argument("box")
+    p.add_argument("out")
+    p.add_argument("--up", type=float, default=0.6)
+    p.add_argument("--wide", type=float, default=1.25)
+    p = sub.add_parser("check")
+    p.add_argument("source")
+    p.add_argument("box")
+    p.add_argument("out")
+    p.add_argument("--run", action="append", required=True)
+    p = sub.add_parser("render")
+    p.add_argument("box")
+    p.add_argument("out_prefix")
+    p.add_argument("--run", action="append", required=True)
+    args = ap.parse_args()
+    {"find-box": cmd_find_box, "squash-cage": cmd_squash_cage, "check": cmd_check, "render": cmd_render}[
+        args.cmd
+    ](args)
+
+
+if __name__ == "__main__":
+    main()

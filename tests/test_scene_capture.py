@@ -1,0 +1,89 @@
+"""The CPU parts of benchmarks/gpu/scene_capture.py (the real-capture GPU script): finding the
+object's box from cameras and Gaussians, and the squashed manual cage."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import torch
+from scene_fixture import make_scene
+
+from cagegs_ns.select import OrientedBox
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu" / "scene_capture.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("scene_capture", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _z_up(p: np.ndarray) -> np.ndarray:
+    return np.stack([p[:, 0], -p[:, 2], p[:, 1]], 1)  # y-up → z-up (x, y, z) → (x, -z, y)
+
+
+def _orbit(centre: np.ndarray, radius: float, height: float, count: int = 24) -> np.ndarray:
+    out = []
+    for k in range(count):
+        a = 2 * math.pi * k / count
+        eye = centre + np.array([radius * math.cos(a), radius * math.sin(a), height])
+        fwd = (centre - eye) / np.linalg.norm(centre - eye)
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
+        out.append(m)
+    return np.stack(out)
+
+
+def test_find_box_on_a_synthetic_capture(tmp_path):
+    mod = _script()
+    splats, labels, _ = make_scene()
+    means = _z_up(splats.means.double().numpy())
+    c2w = _orbit(np.array([0.0, 0.0, 0.25]), 2.5, 1.5)
+    assert np.allclose(mod.look_at_point(c2w), [0.0, 0.0, 0.25], atol=1e-9)
+    res = mod.find_box(means, splats.opacities[:, 0].double().numpy(), c2w, pick="largest")
+    assert res["picked"]["count"] > 5000
+    assert abs(res["support_plane"]["normal"][2]) > 0.999 and abs(res["support_plane"]["offset"]) < 0.005
+    box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
+    inside = box.within(torch.from_numpy(means).float())
+    obj = labels == 1
+    assert float(inside[obj].double().mean()) == 1.0  # the whole object
+    assert not inside[labels >= 2].any()  # neither the wall nor the crate
+    assert inside[labels == 0].any()  # and the floor under it
+    assert res["object_height"] == np.float64(res["object_height"]) and 0.45 < res["object_height"] < 0.55
+
+
+def test_squash_cage_keeps_the_base_plane(tmp_path):
+    from cagegs_ns.io.mesh import obj_text, read_cage
+
+    mod = _script()
+    verts = torch.tensor([[0, 0, 0.5], [1, 0, 0.5], [0, 1, 0.5], [0, 0, 2.0]], dtype=torch.float64)
+    faces = torch.tensor([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    (tmp_path / "c.obj").write_text(obj_text(verts, faces))
+    box = {"center": [0.0, 0.0, 1.0], "support_plane": {"normal": [0.0, 0.0, 1.0], "offset": 0.5}}
+    (tmp_path / "box.json").write_text(json.dumps(box))
+    args = Namespace(
+        cage=tmp_path / "c.obj", box=tmp_path / "box.json", out=tmp_path / "s.obj", up=0.5, wide=2.0
+    )
+    mod.cmd_squash_cage(args)
+    out = read_cage(tmp_path / "s.obj").verts
+    assert torch.allclose(out[:3, 2], torch.full((3,), 0.5, dtype=torch.float64))  # on the plane: stay on it
+    assert torch.allclose(out[3], torch.tensor([0.0, 0.0, 1.25], dtype=torch.float64))
+    assert torch.allclose(out[1], torch.tensor([2.0, 0.0, 0.5], dtype=torch.float64))
+
+
+def test_zoom_window_is_a_clipped_square():
+    mod = _script()
+    x0, y0, x1, y1 = mod.zoom_window(np.array([[10.0, 20.0], [40.0, 30.0]]), 100, 80)
+    assert x1 - x0 == y1 - y0 == 48 and x0 >= 0 and y0 >= 0 and x1 <= 100 and y1 <= 80
+    x0, y0, x1, y1 = mod.zoom_window(np.array([[90.0, 70.0], [99.0, 79.0]]), 100, 80)
+    assert x1 <= 100 and y1 <= 80
