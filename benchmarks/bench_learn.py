@@ -1,12 +1,13 @@
 """Timing of cage learning (and the deformation it drives) for a 200k-Gaussian source.
 
-The source is a mesh turned into N flat Gaussians with SH degree 3 (``tests/helpers_mesh``); the
+The source is a mesh turned into N flat Gaussians with SH degree 3 (``cagegs_ns.eval.mesh_splats``); the
 target is another mesh of the same category. Stages timed: opacity-weighted source sampling,
 target loading, ``learn_cages`` (default settings; its own setup / learn / eval split), and
 ``cagegs_ns.ops.deform.deform_splats`` on all N Gaussians when that module is importable.
 
 Run: ``python benchmarks/bench_learn.py [--num 200000] [--threads 2] [--device cpu] [--machine NAME]``.
-Writes ``benchmarks/results/learn_<machine>.json`` and ``.md``.
+Writes ``benchmarks/results/learn_<machine>.json`` (``benchmarks/make_readme.py`` turns it into the tables of
+``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -22,13 +23,12 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from _machine import load_average, machine_info, machine_slug  # noqa: E402
-from helpers_mesh import load_mesh, mesh_to_splats  # noqa: E402
 
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages  # noqa: E402
+from cagegs_ns.eval.mesh_splats import load_mesh, mesh_to_splats  # noqa: E402
 from cagegs_ns.targets import load_target, sample_source_points  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
@@ -120,7 +120,6 @@ def main() -> None:
         "| stage | seconds |",
         "|---|---|",
     ] + [f"| {k} | {v:.2f} |" for k, v in times.items()]
-    (out / f"learn_{machine}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

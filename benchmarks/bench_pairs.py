@@ -1,17 +1,19 @@
 """Cage learning on every dev pair of ``pairs.json``, scored with that file's protocol.
 
-Each pair goes through ``tests/helpers_pairs.learn_protocol_pair`` (the same code the dev-pair tests
+Each pair goes through ``cagegs_ns.eval.pairs.learn_protocol_pair`` (the same code the dev-pair tests
 run): the source as a Splats model, 30k source and target samples, ``learn_cages``, then the
 protocol's own samples (seeds 0 / 1), frames and bbox-diagonal normalisation for the score.
 
 Run: ``python benchmarks/bench_pairs.py [--machine NAME] [--pairs 0,3] [--threads 2] [--device cpu]``.
-Writes ``benchmarks/results/pairs_<machine>.json`` and ``.md``.
+Writes ``benchmarks/results/pairs_<machine>.json`` (``benchmarks/make_readme.py`` turns it into the tables of
+``benchmarks/README.md``).
 
 ``--pairs-file benchmarks/unseen_pairs.json`` runs pairs of the same categories that tuning never
 saw (same protocol; paths relative to ``../shared/data``). Their ``target_yaw_deg`` is ``"auto"``:
 the quarter turn is chosen blind by ``cagegs_ns.targets.search_yaw`` (what ``--target-yaw auto``
 does) and used for both the identity baseline and ours; the identity baseline is computed here.
-Writes ``benchmarks/results/<file stem>_<machine>.json`` and ``.md``.
+Writes ``benchmarks/results/<file stem>_<machine>.json`` (``benchmarks/make_readme.py`` turns it into the tables of
+``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -28,11 +30,9 @@ from _machine import load_average, machine_info, machine_slug  # noqa: E402  (be
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-
-from helpers_pairs import learn_protocol_pair  # noqa: E402
 
 from cagegs_ns.cage.learn import CageLearnConfig  # noqa: E402
+from cagegs_ns.eval.pairs import learn_protocol_pair  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 
@@ -116,7 +116,6 @@ def main() -> None:
     if rows:
         mean_ratio = sum(r["ratio"] for r in rows) / len(rows)
         lines += ["", f"Mean after / identity: {mean_ratio:.2f}; worst: {max(r['ratio'] for r in rows):.2f}."]
-    (out / f"{stem}_{machine}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -467,7 +467,7 @@ def _pairs() -> list[dict]:
 def test_dev_pair_beats_the_identity_baseline(index):
     if not (SHARED / "pairs.json").is_file():
         pytest.skip("shared data not available")
-    from helpers_pairs import learn_protocol_pair
+    from cagegs_ns.eval.pairs import learn_protocol_pair
 
     pair = _pairs()[index]
     # pairs.json protocol: its own samples (seed 0 / 1), frames, diagonal normalisation.

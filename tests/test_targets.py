@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers_mesh import mesh_to_splats
 from torch import Tensor
 
+from cagegs_ns.eval.mesh_splats import mesh_to_splats
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.targets import (
     TargetShape,

@@ -1,7 +1,7 @@
 """One pairs.json pair through cage learning, scored with that file's protocol.
 
-Used by ``tests/test_cage_learn.py`` (the dev-pair subset) and ``benchmarks/bench_pairs.py`` (all
-pairs, and ``benchmarks/unseen_pairs.json``), so both measure exactly the same thing.
+Used by the dev-pair tests and by ``benchmarks/bench_pairs.py`` (all pairs, and
+``benchmarks/unseen_pairs.json``), so both measure exactly the same thing.
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 
 import torch
-from helpers_mesh import load_mesh, mesh_to_splats
 
 from cagegs_ns.cage.learn import CageLearnConfig, LearnedCages, learn_cages
+from cagegs_ns.eval.mesh_splats import load_mesh, mesh_to_splats
 from cagegs_ns.eval.metrics import protocol_chamfer
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
 from cagegs_ns.targets import apply_frame, load_target, sample_source_points, search_yaw

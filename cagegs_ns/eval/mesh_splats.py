@@ -1,4 +1,5 @@
-"""Test helpers: turn a triangle mesh into a Splats model (a stand-in for a trained splatfacto scene)."""
+"""A triangle mesh as a Splats model of flat Gaussians (a stand-in for a trained splatfacto scene in
+tests and benchmarks)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,440 @@
+"""Write ``benchmarks/README.md`` from the result files ``benchmarks/results/*.json``.
+
+Every table in that README is generated here from the JSON a benchmark wrote; run this after a
+benchmark has written new results::
+
+    python benchmarks/make_readme.py            # rewrites benchmarks/README.md
+    python benchmarks/make_readme.py --check    # exit 1 if the README is not up to date
+
+A result file whose name matches no known benchmark still gets a generic table (its scalar fields
+and its ``rows``/``cases`` list).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+README = HERE / "README.md"
+
+Table = list[str]
+
+
+# --------------------------------------------------------------------------------------------------
+# formatting
+# --------------------------------------------------------------------------------------------------
+
+
+def _num(x: Any, digits: int = 4) -> str:
+    """A number with ``digits`` significant digits ("—" for None)."""
+    if x is None:
+        return "—"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        return f"{x:,}"
+    if isinstance(x, float):
+        if x == 0:
+            return "0"
+        if abs(x) >= 10**digits:
+            return f"{x:,.0f}"
+        if abs(x) < 1e-4:
+            return f"{x:.{digits - 1}e}"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> Table:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(c if isinstance(c, str) else _num(c) for c in row) + " |" for row in rows]
+    return out
+
+
+def _count(n: int) -> str:
+    return (
+        f"{n // 1_000_000}M"
+        if n >= 1_000_000 and n % 1_000_000 == 0
+        else f"{n // 1000}k"
+        if n >= 1000
+        else str(n)
+    )
+
+
+def _machine(d: dict[str, Any]) -> str:
+    """One line: device, threads, torch, load average (whatever the file recorded)."""
+    m = d.get("machine") if isinstance(d.get("machine"), dict) else d.get("meta") or {}
+    if not isinstance(m, dict):
+        m = {}
+    device = m.get("gpu") or d.get("device") if m.get("gpu") or "NVIDIA" in str(d.get("device", "")) else None
+    cpu = m.get("cpu_model") or m.get("cpu") or m.get("device_name")
+    parts = []
+    if device:
+        parts.append(str(device))
+    elif cpu:
+        cores = m.get("cpu_cores") or m.get("cores") or m.get("cpu_count")
+        parts.append(f"{cpu}" + (f", {cores} cores" if cores else ""))
+    threads = m.get("torch_threads")
+    if threads and not device:
+        parts.append(f"{threads} torch thread{'s' if threads != 1 else ''}")
+    torch_version = m.get("torch") or d.get("torch")
+    if torch_version:
+        parts.append(f"torch {torch_version}")
+    load = m.get("load_average_1_5_15min") or m.get("load_average")
+    if load:
+        parts.append("load average " + " / ".join(f"{x:.2f}" for x in load))
+    line = "; ".join(parts) if parts else "machine not recorded"
+    command = d.get("command") or m.get("command")
+    return f"Machine: {line}." + (f" Command: `{command}`." if command else "")
+
+
+# --------------------------------------------------------------------------------------------------
+# one renderer per benchmark
+# --------------------------------------------------------------------------------------------------
+
+
+def _deform(d: dict[str, Any]) -> Table:
+    scheme_names = {
+        "exact": "exact J, fused kernel",
+        "exact_torch": "exact J, PyTorch AD",
+        "sampled": "sampled J (paper)",
+    }
+    rows = []
+    for r in d["runs"]:
+        st = r["stages"]
+        sec = {k: v["seconds"] for k, v in st.items()}
+        rows.append(
+            [
+                _count(r["n"]),
+                r["device"],
+                scheme_names.get(r["scheme"], r["scheme"]),
+                sec.get("mvc"),
+                sec.get("field"),
+                sec.get("cov_sh"),
+                sec.get("fast"),
+            ]
+        )
+    return _table(
+        [
+            "N",
+            "device",
+            "Jacobian",
+            "MVC alone",
+            "MVC + J",
+            "covariance + SH, float64",
+            "viewer fast path, float32",
+        ],
+        rows,
+    )
+
+
+def _e2e(d: dict[str, Any]) -> Table:
+    rows = []
+    for r in d["rows"]:
+        graph = r.get("learn_cuda_graph")
+        rows.append(
+            [
+                r["case"],
+                r["num_gaussians"],
+                r["jacobian"],
+                r.get("jacobian_backend", "—"),
+                "—" if graph is None else ("CUDA graphs" if graph else "eager"),
+                r["total_s"],
+                r.get("cold_total_s"),
+                r["stages_s"].get("learn_cages"),
+                r["deformation_stages_s"],
+                r.get("peak_gpu_memory_gib"),
+                r.get("chamfer_after"),
+            ]
+        )
+    return _table(
+        [
+            "case",
+            "N",
+            "Jacobian",
+            "backend",
+            "learning steps",
+            "total s (warm)",
+            "total s (first run)",
+            "learn s",
+            "deformation stages s",
+            "peak GPU GiB",
+            "Chamfer after",
+        ],
+        rows,
+    )
+
+
+def _pairs(d: dict[str, Any]) -> Table:
+    rows = [
+        [
+            r["pair"],
+            r["target_yaw_deg"],
+            r["cd_identity_baseline"],
+            r["cd_after"],
+            f"{r['ratio']:.2f}×",
+            r["seconds_learn"],
+        ]
+        for r in d["rows"]
+    ]
+    ratios = [r["ratio"] for r in d["rows"]]
+    out = _table(["pair", "target yaw", "CD identity baseline", "CD after", "ratio", "seconds"], rows)
+    out += ["", f"Mean ratio {statistics.mean(ratios):.2f}×, worst {max(ratios):.2f}× (lower is better)."]
+    return out
+
+
+def _learn(d: dict[str, Any]) -> Table:
+    meta = d["meta"]
+    out = [f"{_count(meta['num_gaussians'])} Gaussians, {meta['source']} → {meta['target']}.", ""]
+    return out + _table(["stage", "seconds"], [[k, v] for k, v in d["seconds"].items()])
+
+
+def _learn_modes(d: dict[str, Any]) -> Table:
+    rows = [
+        [r["mode"], r["median_s"], 1000 * r["per_network_step_s"], r["refine_s"], r["chamfer_after"][0]]
+        for r in d["rows"]
+    ]
+    return _table(
+        ["learning steps", "all steps s", "per network step ms", "refinement s", "Chamfer after"], rows
+    )
+
+
+def _scale(d: dict[str, Any]) -> Table:
+    return _table(
+        [
+            "N",
+            "device",
+            "MVC + exact J s",
+            "covariance + SH s",
+            "total s",
+            "peak RSS GiB",
+            "peak GPU GiB",
+            "all finite",
+        ],
+        [
+            [
+                _count(d["n"]),
+                d["device"],
+                d["mvc_and_exact_jacobian_s"],
+                d["covariance_and_sh_s"],
+                d["total_deformation_s"],
+                d["peak_rss_gib"],
+                d.get("peak_gpu_gib"),
+                d["all_outputs_finite"],
+            ]
+        ],
+    )
+
+
+def _slider(d: dict[str, Any]) -> Table:
+    rows = [
+        [_count(c["N"]), c["sh_degree"], c["precision"], c.get("cuda_graph", "—"), 1000 * c["median_s"]]
+        for c in d["cases"]
+    ]
+    return _table(["N", "SH degree", "precision", "CUDA graph", "median ms per update"], rows)
+
+
+def _fidelity(d: dict[str, Any]) -> Table:
+    rows = [
+        [r["label"], r["psnr"], r["psnr_object"], r["ssim"], r.get("lpips"), r["chamfer"]] for r in d["rows"]
+    ]
+    out = [
+        f"{d['train_views']} unlit renders ({d['size']}×{d['size']}) of a textured mesh ({d['mesh_faces']:,} "
+        f"faces), splatfacto trained {d['train_iterations']} steps on them; one MVC cage map applied to the "
+        f"splat and to the mesh; {d['test_views']} held-out cameras, {d['background']} background.",
+        "",
+    ]
+    return out + _table(["", "PSNR ↑", "PSNR (object) ↑", "SSIM ↑", "LPIPS ↓", "Chamfer ↓"], rows)
+
+
+def _silhouette(d: dict[str, Any]) -> Table:
+    return _table(
+        ["", "before", "after"],
+        [
+            ["mean IoU", d["mean_iou_before"], d["mean_iou_after"]],
+            [
+                "Gaussian centres' RMS error / cage half-diagonal",
+                d["means_rms_error_rel_before"],
+                d["means_rms_error_rel_after"],
+            ],
+            [
+                "cage vertices' RMS error / cage half-diagonal",
+                d["cage_rms_error_rel_before"],
+                d["cage_rms_error_rel_after"],
+            ],
+        ],
+    ) + [
+        "",
+        f"{d['steps']} steps, {1000 * d['seconds_per_step']:.0f} ms each, {d['num_gaussians']:,} Gaussians.",
+    ]
+
+
+def _generic(d: Any) -> Table:
+    if not isinstance(d, dict):
+        return ["(not a JSON object)"]
+    scalars = [[k, v] for k, v in d.items() if isinstance(v, int | float | str | bool) and "/" not in str(v)]
+    out = _table(["field", "value"], scalars) if scalars else []
+    for key in ("rows", "cases", "runs"):
+        items = d.get(key)
+        if isinstance(items, list) and items and isinstance(items[0], dict):
+            cols = [k for k, v in items[0].items() if isinstance(v, int | float | str | bool)]
+            out += ["", *_table(cols, [[it.get(c) for c in cols] for it in items])]
+    return out
+
+
+Renderer = Callable[[dict[str, Any]], Table]
+
+SECTIONS: list[tuple[str, str, str, Renderer]] = [
+    (
+        "deform_*.json",
+        "Deformation stages",
+        "`benchmarks/bench_deform.py`: the deformation of N Gaussians (SH degree 3) by a 42-vertex cage "
+        "under a smooth non-linear map, each (N, Jacobian) in its own process; seconds. The J columns "
+        "include the MVC.",
+        _deform,
+    ),
+    (
+        "e2e_*.json",
+        "End to end",
+        "`benchmarks/bench_e2e.py`: the whole `ns-cage-deform` job (load, learn the cages, MVC, J, "
+        "covariance + SH, write); the warm total is the second of two runs in one process.",
+        _e2e,
+    ),
+    (
+        "pairs_*.json",
+        "Cage learning on the dev pairs",
+        "`benchmarks/bench_pairs.py`: every pair of the shared `pairs.json`, scored with its protocol "
+        "(bounding-box-diagonal normalisation, squared L2 Chamfer summed both ways), default settings.",
+        _pairs,
+    ),
+    (
+        "unseen_pairs_*.json",
+        "Cage learning on unseen pairs",
+        "`benchmarks/bench_pairs.py --pairs-file benchmarks/unseen_pairs.json`: other meshes of the same "
+        "categories, never used for tuning; the quarter turn chosen by `--target-yaw auto`'s search.",
+        _pairs,
+    ),
+    (
+        "learn_cpu*.json",
+        "A 200k-Gaussian source",
+        "`benchmarks/bench_learn.py`: cage learning for a mesh turned into flat Gaussians, then the "
+        "deformation of all of them.",
+        _learn,
+    ),
+    (
+        "learn_modes_*.json",
+        "Cage-learning step modes on CUDA",
+        "`benchmarks/bench_learn_modes.py`: the same 500 learning steps captured as CUDA graphs or run eagerly.",
+        _learn_modes,
+    ),
+    (
+        "scale_*.json",
+        "Scale",
+        "`benchmarks/bench_scale.py`: synthetic Gaussians, SH degree 3, the whole deformation in float64, chunked.",
+        _scale,
+    ),
+    (
+        "slider_*.json",
+        "Viewer slider update",
+        "`benchmarks/bench_slider.py`: one λ-slider update (means, covariance, SH) of N Gaussians.",
+        _slider,
+    ),
+    (
+        "fidelity_*.json",
+        "Texture fidelity against exact ground truth",
+        "`benchmarks/gpu/fidelity.sh` (see `docs/evaluation.md`).",
+        _fidelity,
+    ),
+    (
+        "silhouette_*.json",
+        "Silhouette fit",
+        "`benchmarks/gpu/silhouette.py`: three target silhouettes rendered under a known cage map, fitted by "
+        "gsplat alpha.",
+        _silhouette,
+    ),
+]
+
+IMAGES = [
+    (
+        "grid_known_cage.png",
+        "A known cage deformation of a trained splatfacto scene, rendered by each run's model.",
+    ),
+    ("grid_learned.png", "Learned cages on the same scene (`--source-filter density --outside keep`)."),
+    ("lambda_strip.png", "The viewer's λ slider, driven as the viewer does (−0.25 … 1.25)."),
+    ("fidelity_cuda.png", "The texture-fidelity benchmark's renders."),
+    ("silhouette_cuda.png", "The silhouette fit."),
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# the README
+# --------------------------------------------------------------------------------------------------
+
+
+def render(results: Path = RESULTS) -> str:
+    """The README text for the result files in ``results``."""
+    lines = [
+        "# Benchmarks",
+        "",
+        "<!-- Generated by benchmarks/make_readme.py from benchmarks/results/*.json: do not edit by hand. -->",
+        "",
+        "Each `bench_*.py` prints its numbers and writes a JSON file to `benchmarks/results/` with the "
+        "machine, its load average and the settings; `python benchmarks/make_readme.py` turns those "
+        "files into the tables below. Timings taken on a shared or loaded machine are upper bounds. "
+        "The GPU scripts are in `benchmarks/gpu/`.",
+    ]
+    files = sorted(p for p in results.glob("*.json"))
+    used: set[Path] = set()
+    for pattern, title, what, renderer in SECTIONS:
+        matched = [p for p in files if p.match(pattern) and p not in used]
+        if pattern == "pairs_*.json":
+            matched = [p for p in matched if not p.name.startswith("unseen_")]
+        if not matched:
+            continue
+        lines += ["", f"## {title}", "", what]
+        for path in matched:
+            used.add(path)
+            d = json.loads(path.read_text())
+            lines += ["", f"`results/{path.name}` — {_machine(d)}", "", *renderer(d)]
+    rest = [p for p in files if p not in used]
+    if rest:
+        lines += ["", "## Other results"]
+        for path in rest:
+            d = json.loads(path.read_text())
+            lines += [
+                "",
+                f"### `results/{path.name}`",
+                "",
+                _machine(d) if isinstance(d, dict) else "",
+                "",
+                *_generic(d),
+            ]
+    pictures = [(name, caption) for name, caption in IMAGES if (results / name).is_file()]
+    if pictures:
+        lines += ["", "## Renders"]
+        for name, caption in pictures:
+            lines += ["", caption, "", f"![{name}](results/{name})"]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--check", action="store_true", help="exit 1 if benchmarks/README.md is not up to date"
+    )
+    args = parser.parse_args()
+    text = render()
+    if args.check:
+        sys.exit(0 if README.is_file() and README.read_text() == text else 1)
+    README.write_text(text)
+    print(f"wrote {README} ({len(text)} characters)")
+
+
+if __name__ == "__main__":
+    main()

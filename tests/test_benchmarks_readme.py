@@ -1,0 +1,37 @@
+"""benchmarks/make_readme.py renders every result file into benchmarks/README.md."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _make_readme():
+    spec = importlib.util.spec_from_file_location("make_readme", REPO / "benchmarks" / "make_readme.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_result_file_gets_a_section():
+    text = _make_readme().render()
+    for path in (REPO / "benchmarks" / "results").glob("*.json"):
+        assert f"`results/{path.name}`" in text, path.name
+    assert "/work/" not in text and "/tmp/" not in text  # no paths of the machines that ran them
+
+
+def test_unknown_results_get_a_generic_table(tmp_path):
+    (tmp_path / "contention_x.json").write_text(
+        json.dumps(
+            {"machine": {"cpu_model": "CPU", "cpu_cores": 4}, "rows": [{"case": "quiet", "seconds": 1.5}]}
+        )
+    )
+    (tmp_path / "slider_y.json").write_text(
+        json.dumps({"cases": [{"N": 1000, "sh_degree": 3, "precision": "float32", "median_s": 0.002}]})
+    )
+    text = _make_readme().render(tmp_path)
+    assert "## Other results" in text and "| quiet | 1.5 |" in text and "CPU, 4 cores" in text
+    assert "## Viewer slider update" in text and "| 1k | 3 | float32 | — | 2 |" in text
