@@ -14,10 +14,8 @@ on GPU (the viewer's λ slider). One-sided Jacobi works on ``M = (J R) S`` itsel
 matrices (Demmel & Veselić 1992): a Gaussian a million times thinner than it is wide keeps its
 thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T`` cannot do.
 
-Measured on one H100 for 1M Gaussians: :func:`update_covariance_fast` 14 ms and
-:func:`polar_rotation_fast` 15 ms in float32 (``torch.linalg.svd`` alone takes 176 ms there);
-the float64 reference :func:`update_covariance` with ``torch.linalg.svd`` 379 ms. Against it the float32 fast path keeps
-covariances to ~2e-6 relative and scales to ~2e-6 relative (CPU and GPU alike).
+Against the float64 reference the float32 fast path keeps covariances and scales to within 1e-5
+relative (tested); its speed is in ``benchmarks/bench_slider.py``.
 """
 
 from __future__ import annotations
