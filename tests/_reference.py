@@ -87,3 +87,22 @@ def sh_bands_1_3(d: Tensor) -> Tensor:
         ],
         -1,
     )  # fmt: skip
+
+
+def chamfer(a: Tensor, b: Tensor) -> Tensor:
+    """Squared-L2 Chamfer distance of point sets a [P, 3] and b [Q, 3]: the mean nearest squared
+    distance from a to b plus that from b to a, by the full [P, Q] distance matrix."""
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    return d.min(1).values.mean() + d.min(0).values.mean()
+
+
+def protocol_chamfer(a: Tensor, b: Tensor) -> Tensor:
+    """:func:`chamfer` of a [P, 3] and b [Q, 3] after centring each on its bounding-box centre and
+    dividing by its bounding-box diagonal (the pairs.json protocol), in float64."""
+
+    def norm(p: Tensor) -> Tensor:
+        p = p.to(F64)
+        lo, hi = p.amin(0), p.amax(0)
+        return (p - (lo + hi) / 2) / torch.linalg.norm(hi - lo)
+
+    return chamfer(norm(a), norm(b))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _reference import chamfer as _naive_chamfer
 
 from cagegs_ns.ops.chamfer import chamfer_distance, nearest_neighbors, normalise_points
 
@@ -13,11 +14,6 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 @pytest.fixture(params=DEVICES)
 def device(request) -> torch.device:
     return torch.device(request.param)
-
-
-def _naive_chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
-    return d.min(1).values.mean() + d.min(0).values.mean()
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])

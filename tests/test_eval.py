@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _reference import protocol_chamfer
 from _tiny_vit import TinyViT
 
 from cagegs_ns.eval import metrics as M
@@ -30,13 +31,7 @@ from cagegs_ns.eval.dino import (
 
 
 def _naive_chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    def norm(p):
-        lo, hi = p.min(0), p.max(0)
-        return (p - (lo + hi) / 2) / np.linalg.norm(hi - lo)
-
-    a, b = norm(a), norm(b)
-    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
-    return float(d.min(1).mean() + d.min(0).mean())
+    return float(protocol_chamfer(torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))))
 
 
 def test_protocol_chamfer_matches_naive_reference():
