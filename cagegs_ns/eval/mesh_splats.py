@@ -8,6 +8,7 @@ import math
 import numpy as np
 import torch
 
+from cagegs_ns.io.ply import splats_from_numpy
 from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import Splats
 
@@ -66,18 +67,7 @@ def mesh_to_splats(
     rng = np.random.default_rng(seed)
     features_rest = 0.05 * rng.standard_normal((num, k - 1, 3))
     opac = np.full((num, 1), math.log(opacity / (1.0 - opacity)))
-
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
-
-    return Splats(
-        means=t(points),
-        quats=t(quats),
-        scales=t(scales),
-        opacities=t(opac),
-        features_dc=t(features_dc),
-        features_rest=t(features_rest),
-    )
+    return splats_from_numpy(points, quats, scales, opac, features_dc, features_rest)
 
 
 def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:

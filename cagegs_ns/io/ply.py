@@ -164,7 +164,7 @@ def _columns(data: np.ndarray, names: list[str] | tuple[str, ...]) -> np.ndarray
     return np.stack([np.asarray(data[n], dtype=np.float64) for n in names], axis=1)
 
 
-def _to_splats(
+def splats_from_numpy(
     means: np.ndarray,
     quats: np.ndarray,
     scales: np.ndarray,
@@ -172,6 +172,8 @@ def _to_splats(
     features_dc: np.ndarray,
     features_rest: np.ndarray,
 ) -> Splats:
+    """Splats (float32, CPU) from numpy arrays in the module's conventions; opacities [N] or [N, 1]."""
+
     def t(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
@@ -192,7 +194,7 @@ def _read_trainer_layout(path: Path, vertex) -> Splats:
         raise ValueError(f"{path}: not a Gaussian-splat PLY, vertex element lacks properties {missing}")
     data = vertex.data
     rest_names = _f_rest_names(props, str(path))
-    return _to_splats(
+    return splats_from_numpy(
         means=_columns(data, ("x", "y", "z")),
         quats=_columns(data, ("rot_0", "rot_1", "rot_2", "rot_3")),
         scales=_columns(data, ("scale_0", "scale_1", "scale_2")),
@@ -288,7 +290,7 @@ def _read_compressed_layout(path: Path, ply) -> Splats:
         features_rest = _sh_rest_from_flat((unit - 0.5) * 8.0, f"{path} (sh element)")
     else:
         features_rest = np.zeros((n, 0, 3))
-    return _to_splats(means, quats, scales, opacities, features_dc, features_rest)
+    return splats_from_numpy(means, quats, scales, opacities, features_dc, features_rest)
 
 
 def read_gaussian_ply(path: str | os.PathLike) -> Splats:
