@@ -487,8 +487,6 @@ class SelectionSettings:
     cut_fraction: float = 0.02
     """Warn that the box cuts through the object when more than this fraction of the object's dense
     Gaussians lie within ``face_band`` of a side or top face."""
-    seed: int = 0
-    """Seed of the support plane's RANSAC and of the spacing estimate's subsets."""
 
     def __post_init__(self) -> None:
         for name in ("contact_band", "face_band", "plane_threshold", "cut_fraction"):
@@ -535,6 +533,7 @@ def select_object(
     opacities: Tensor,
     box: Box,
     settings: SelectionSettings | None = None,
+    seed: int = 0,
 ) -> Selection:
     """Split a model's Gaussians into untouched (outside the box), support and object.
 
@@ -544,6 +543,7 @@ def select_object(
         opacities: [N, 1] or [N] logit opacities.
         box: the selection box.
         settings: options (defaults if None).
+        seed: seed of the support plane's RANSAC and of the spacing estimate's subsets.
 
     Returns:
         The :class:`Selection` with counts and the support plane in ``report`` and any warnings.
@@ -571,7 +571,7 @@ def select_object(
 
     from scipy.spatial import cKDTree
 
-    gen = torch.Generator().manual_seed(settings.seed)
+    gen = torch.Generator().manual_seed(seed)
     all_finite = m64[finite.cpu()]
     tree = cKDTree(all_finite.numpy())
     k = 8
@@ -595,7 +595,7 @@ def select_object(
     plane = None
     if settings.support == "auto":
         plane = fit_support_plane(
-            pts_in, box, settings.support_up, threshold=settings.plane_threshold, seed=settings.seed
+            pts_in, box, settings.support_up, threshold=settings.plane_threshold, seed=seed
         )
     warnings: list[str] = []
     if plane is not None:
@@ -828,6 +828,32 @@ def scene_weights(points: Tensor, selection: Selection, widths: dict[str, Any]) 
     return w, grad
 
 
+def _widen_bands(widths: dict[str, Any], points: Tensor, selection: Selection, factor: float = 1.5) -> bool:
+    """Widen (in place) every fade band that holds one of ``points`` by ``factor``, up to its cap
+    (half the object's height, half the box's edge). Returns whether any band grew."""
+    x = points.detach().to(torch.float64)
+    grew = False
+    plane = selection.plane
+    if plane is not None and widths.get("contact"):
+        h = plane.height(x) - plane.tolerance
+        cap = 0.5 * float(selection.report.get("object_height", widths["contact"] * 10))
+        if bool(((h >= 0) & (h < widths["contact"])).any()) and widths["contact"] < cap:
+            widths["contact"] = min(cap, factor * widths["contact"])
+            grew = True
+    if widths.get("faces"):
+        rot = selection.box.rotation_matrix.to(x.device)
+        local = (x - selection.box.center_tensor.to(x.device)) @ rot
+        half = selection.box.size / 2
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                key = f"{'-' if sign > 0 else '+'}{'xyz'[axis]}"
+                depth = float(half[axis]) + sign * local[:, axis]
+                if bool((depth < widths["faces"][key]).any()) and widths["faces"][key] < float(half[axis]):
+                    widths["faces"][key] = min(float(half[axis]), factor * widths["faces"][key])
+                    grew = True
+    return grew
+
+
 def blend_field(means: Tensor, deformed: Tensor, jacobian: Tensor, w: Tensor, grad: Tensor):
     """The cage map faded by weights: μ'' = x + w (μ' − x), J'' = I + w (J − I) + (μ' − x) ∇wᵀ.
 
@@ -933,6 +959,7 @@ def deform_scene(
     """
     from dataclasses import replace as _replace
 
+    from cagegs_ns.ops.covariance import det3
     from cagegs_ns.ops.deform import DeformField, apply_deformation, compute_deformation
 
     device = splats.means.device
@@ -941,8 +968,13 @@ def deform_scene(
     sub = splats.index(idx)
     field_ = compute_deformation(sub.means, cage_src.to(device), cage_dst.to(device), deform_settings)
     widths = fade_widths(sub.means, field_.deformed_means - sub.means.double(), selection, settings)
-    w, grad = scene_weights(sub.means, selection, widths)
-    mu, jac = blend_field(sub.means, field_.deformed_means, field_.jacobian, w.to(device), grad.to(device))
+    raw_ok = det3(field_.jacobian) > 0
+    for _ in range(12):
+        w, grad = scene_weights(sub.means, selection, widths)
+        mu, jac = blend_field(sub.means, field_.deformed_means, field_.jacobian, w, grad)
+        folded = (det3(jac) <= 0) & raw_ok  # folded by a fade, not by the cage itself
+        if not bool(folded.any()) or not _widen_bands(widths, sub.means[folded], selection):
+            break
     blended = DeformField(mu, jac, field_.inside, field_.finite, dict(field_.stats))
     out_sub, stats = apply_deformation(sub, blended, deform_settings.interpolation, _replace(deform_settings))
     out = scatter_splats(splats, moving, out_sub)
