@@ -40,12 +40,13 @@ REPO = Path(__file__).resolve().parents[1]
 def _problem(n: int, device: torch.device, seed: int = 0):
     import trimesh
 
+    from cagegs_ns.cage.known_map import wavy_cage_map
     from cagegs_ns.types import Cage, Splats
 
     mesh = trimesh.creation.icosphere(subdivisions=1)
     verts = torch.tensor(mesh.vertices, dtype=torch.float64)
     faces = torch.tensor(mesh.faces, dtype=torch.int64)
-    bent = verts + 0.25 * torch.sin(2.5 * verts[:, [1, 2, 0]]) + 0.1 * verts**2
+    bent = wavy_cage_map(verts)
     g = torch.Generator().manual_seed(seed)
     dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
     means = dirs * 0.9 * torch.rand(n, 1, generator=g) ** (1 / 3)  # inside the inscribed sphere

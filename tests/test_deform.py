@@ -9,6 +9,7 @@ import torch
 import trimesh
 from _reference import covariance as _covariance
 
+from cagegs_ns.cage.known_map import wavy_cage_map
 from cagegs_ns.ops.covariance import polar_rotation
 from cagegs_ns.ops.deform import (
     DeformField,
@@ -39,8 +40,7 @@ def _box_cage() -> Cage:
 
 
 def _bent(cage: Cage) -> Cage:
-    v = cage.verts
-    return cage.with_verts(v + 0.25 * torch.sin(2.5 * v[:, [1, 2, 0]]) + 0.1 * v**2)
+    return cage.with_verts(wavy_cage_map(cage.verts))
 
 
 def _splats(n: int, seed: int, degree: int = 3, radius: float = 0.7, dtype=F64, device="cpu") -> Splats:

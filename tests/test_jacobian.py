@@ -6,6 +6,7 @@ import pytest
 import torch
 import trimesh
 
+from cagegs_ns.cage.known_map import wavy_cage_map as _bend
 from cagegs_ns.ops.jacobian import exact_jacobian, sampled_jacobian
 from cagegs_ns.ops.mvc import mean_value_coordinates
 
@@ -15,11 +16,6 @@ F64 = torch.float64
 def _icosphere() -> tuple[torch.Tensor, torch.Tensor]:
     mesh = trimesh.creation.icosphere(subdivisions=1)
     return torch.tensor(mesh.vertices, dtype=F64), torch.tensor(mesh.faces, dtype=torch.int64)
-
-
-def _bend(verts: torch.Tensor) -> torch.Tensor:
-    """A smooth, clearly non-linear deformation of the cage vertices."""
-    return verts + 0.25 * torch.sin(2.5 * verts[:, [1, 2, 0]]) + 0.1 * verts**2
 
 
 def _points(num: int, seed: int, radius: float = 0.7) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cagegs_ns.cage.known_map import known_cage_map
+from cagegs_ns.cage.known_map import known_cage_map, wavy_cage_map
 from cagegs_ns.cage.template import icosphere
 
 F64 = torch.float64
@@ -39,3 +39,13 @@ def test_matches_the_formula_per_vertex(offset):
 def test_bad_axes_raise():
     with pytest.raises(ValueError, match="two different axes"):
         known_cage_map(_verts(), axis=1, bend_axis=1)
+
+
+def test_wavy_map_matches_the_formula_per_vertex():
+    import math
+
+    v = _verts()
+    out = wavy_cage_map(v)
+    for p, q in zip(v.tolist(), out.tolist(), strict=True):
+        want = [p[i] + 0.25 * math.sin(2.5 * p[(i + 1) % 3]) + 0.1 * p[i] ** 2 for i in range(3)]
+        assert q == pytest.approx(want, abs=1e-12)

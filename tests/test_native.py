@@ -8,6 +8,7 @@ import pytest
 import torch
 import trimesh
 
+from cagegs_ns.cage.known_map import wavy_cage_map as _bend
 from cagegs_ns.ops import native
 from cagegs_ns.ops.jacobian import _bbox_diagonal, _map_and_jacobian_raw, exact_jacobian
 
@@ -21,10 +22,6 @@ def _lumpy_cage(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     verts = verts * (1.0 + 0.25 * torch.rand(verts.shape[0], 1, generator=g, dtype=F64))
     return verts, torch.tensor(mesh.faces, dtype=torch.int64)
-
-
-def _bend(verts: torch.Tensor) -> torch.Tensor:
-    return verts + 0.25 * torch.sin(2.5 * verts[:, [1, 2, 0]]) + 0.1 * verts**2
 
 
 def _points(num: int, seed: int, radius: float) -> torch.Tensor:

@@ -1,7 +1,9 @@
-"""A known smooth, non-affine map of cage vertices: the ground truth of benchmarks and tests.
+"""Known smooth, non-affine maps of cage vertices: the ground truth of benchmarks and tests.
 
-Stretch along one axis, bend a second axis quadratically along it, taper the third linearly along
-it. Because the map is known, a cage learned or fitted towards its result can be compared with it.
+:func:`known_cage_map` stretches along one axis, bends a second axis quadratically along it and
+tapers the third linearly along it; because the map is known, a cage learned or fitted towards its
+result can be compared with it. :func:`wavy_cage_map` is a strongly non-linear map for the
+deformation maths (MVC, Jacobians, covariances).
 """
 
 from __future__ import annotations
@@ -53,3 +55,16 @@ def known_cage_map(
     y[:, bend_axis] = x[:, bend_axis] + bend * (x[:, axis] + bend_offset) ** 2 - bend * bend_offset**2
     y[:, side] = x[:, side] * (1.0 + taper * x[:, axis])
     return y * h + c
+
+
+def wavy_cage_map(verts: Tensor) -> Tensor:
+    """A smooth, clearly non-linear map of cage vertices near the unit sphere: each coordinate moves
+    by 0.25·sin(2.5·(the next coordinate)) + 0.1·(itself)², v' = v + 0.25 sin(2.5 v_(y,z,x)) + 0.1 v².
+
+    Args:
+        verts: [V, 3] cage vertices.
+
+    Returns:
+        [V, 3] mapped vertices (same dtype).
+    """
+    return verts + 0.25 * torch.sin(2.5 * verts[:, [1, 2, 0]]) + 0.1 * verts**2
