@@ -133,3 +133,37 @@ def test_read_cage_merges_vertices_on_request(tmp_path):
     assert read_cage(tmp_path / "s.stl").num_verts == len(soup)
     merged = read_cage(tmp_path / "s.stl", merge_vertices=True)
     assert merged.num_verts == cage.num_verts and cage_is_closed_manifold(merged)[0]
+
+
+def test_closed_manifold_check_agrees_with_trimesh_and_also_checks_fans():
+    """Where trimesh decides (watertight, consistent winding) ours agrees; it also rejects a vertex
+    where two closed sheets touch, which trimesh calls watertight."""
+    import trimesh
+
+    box = trimesh.creation.box()
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    flipped = ico.faces.copy()
+    flipped[0] = flipped[0, ::-1]
+    cases = {
+        "box": (box.vertices, box.faces),
+        "icosphere": (ico.vertices, ico.faces),
+        "open": (box.vertices, box.faces[:-2]),
+        "one face flipped": (ico.vertices, flipped),
+        "two boxes apart": (
+            np.concatenate([box.vertices, box.vertices + 3.0]),
+            np.concatenate([box.faces, box.faces + len(box.vertices)]),
+        ),
+    }
+    for name, (v, f) in cases.items():
+        mesh = trimesh.Trimesh(v, f, process=False)
+        ours, _ = cage_is_closed_manifold(Cage(torch.as_tensor(v, dtype=torch.float64), torch.as_tensor(f)))
+        assert ours == (mesh.is_watertight and mesh.is_winding_consistent), name
+    # Two tetrahedra sharing one vertex: every edge has two faces, but the vertex has two fans.
+    tet_v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    tet_f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    v = np.concatenate([tet_v, -tet_v[1:]])
+    f = np.concatenate([tet_f, np.where(tet_f == 0, 0, tet_f + 3)])
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight
+    ok, why = cage_is_closed_manifold(Cage(torch.as_tensor(v), torch.as_tensor(f)))
+    assert not ok and "more than one fan" in why
