@@ -24,6 +24,7 @@ from cagegs_ns.eval.cameras import (
     orbit_cameras,
     orbit_directions,
     project_points,
+    read_dataparser_transform,
     read_transforms,
     write_transforms,
 )
@@ -54,6 +55,32 @@ def test_look_at_projects_target_to_principal_point():
     assert uv[0, 1] < 40 and uv[1, 0] > 50
     with pytest.raises(ValueError, match="parallel to the up vector"):
         look_at(np.array([0.0, 3.0, 0.0]), np.zeros(3))
+
+
+def test_camera_set_member_is_the_same_pinhole_camera():
+    cams = _cams(3)
+    pts = np.random.default_rng(0).normal(size=(20, 3)) * 0.5
+    for i in range(len(cams)):
+        cam = cams.camera(i)
+        assert (cam.width, cam.height, cam.fx, cam.cx) == (cams.width, cams.height, cams.fx, cams.cx)
+        uv_gl, depth_gl = project_points(pts, cams.c2w[i], cams.fx, cams.fy, cams.cx, cams.cy)
+        uv_cv, depth_cv = cam.project(torch.from_numpy(pts))
+        np.testing.assert_allclose(uv_cv.numpy(), uv_gl, atol=1e-9)
+        np.testing.assert_allclose(depth_cv.numpy(), depth_gl, atol=1e-12)
+
+
+def test_read_dataparser_transform(tmp_path):
+    config = tmp_path / "config.yml"
+    assert read_dataparser_transform(config) is None
+    t = np.eye(4)[:3] + 0.1
+    (tmp_path / "dataparser_transforms.json").write_text(json.dumps({"transform": t.tolist(), "scale": 0.5}))
+    got, scale = read_dataparser_transform(config)
+    assert (
+        got.shape == (4, 4) and np.allclose(got[:3], t) and np.allclose(got[3], [0, 0, 0, 1]) and scale == 0.5
+    )
+    (tmp_path / "dataparser_transforms.json").write_text(json.dumps({"transform": [[1.0, 0.0]]}))
+    with pytest.raises(ValueError, match="transform must be 3x4 or 4x4"):
+        read_dataparser_transform(config)
 
 
 def test_orbit_directions_band_and_disjoint_offsets():
