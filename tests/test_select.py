@@ -273,3 +273,10 @@ def test_deform_scene_moves_only_the_object_and_keeps_its_base(scene):
     # continuity: neighbouring Gaussians' displacements differ by about their distance at most
     seam = seam_metric(splats.means[sel.in_box], out.means[sel.in_box])
     assert seam["ratio_p99"] < 3.0
+
+
+def test_box_on_a_bare_floor_is_an_error(scene):
+    splats, _, _ = scene
+    box = OrientedBox.from_flags((-0.8, 0.1, 0.8), (0, 0, 0), (0.4, 0.4, 0.4))
+    with pytest.raises(CageGSError, match="lie above its support plane .* the box holds no object"):
+        select_object(splats.means, splats.opacities, box)

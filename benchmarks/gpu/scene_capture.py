@@ -95,12 +95,16 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     if len(pts) < 500:
         raise SystemExit(f"only {len(pts)} opaque Gaussians within {radius:.3g} of the look-at point")
     region = AxisBox(tuple(pts.min(0) - 1e-6), tuple(pts.max(0) + 1e-6))
-    plane = fit_support_plane(torch.from_numpy(pts), region, up="z", threshold=0.005)
+    plane = fit_support_plane(torch.from_numpy(pts), region, up="z", threshold=0.005, low_fraction=0.7)
     if plane is None:
         raise SystemExit("no support plane near the look-at point")
     n = plane.normal.numpy()
     h = pts @ n - plane.offset
-    above = pts[(h > 2 * plane.tolerance) & (h < 0.5 * radius)]
+    band = (h > 2 * plane.tolerance) & (h < 0.5 * radius)
+    # Leave out the lowest tenth of the objects' heights: objects touching each other or bumps of
+    # the support connect there.
+    floor_cut = max(2 * plane.tolerance, 0.1 * float(np.quantile(h[band], 0.95))) if band.any() else 0.0
+    above = pts[band & (h > floor_cut)]
     labels = _clusters(above)
     ids, counts = np.unique(labels, return_counts=True)
     objects = [i for i, c in zip(ids, counts, strict=True) if c >= 300]
@@ -139,7 +143,7 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     c = chosen["points"]
     local = c @ rot
     lo, hi = local.min(0), local.max(0)
-    height = hi[2] - plane.offset
+    height = hi[2] - plane.offset  # the cluster was cut above floor_cut: its base is the plane
     lo_z = plane.offset - 0.25 * height
     hi_z = hi[2] + 0.25 * height
     mid_xy = 0.5 * (lo[:2] + hi[:2])
@@ -165,12 +169,40 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     }
 
 
+def plot_box(means: np.ndarray, opac_logit: np.ndarray, box: dict, path: Path) -> None:
+    """Top and side views of the opaque Gaussians near the box, the box's outline drawn in."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    obb = OrientedBox.from_flags(box["center"], box["rotation"], box["scale"])
+    rot, c, half = obb.rotation_matrix.numpy(), np.asarray(box["center"]), obb.size.numpy() / 2
+    local = (means - c) @ rot
+    keep = (1.0 / (1.0 + np.exp(-opac_logit)) > 0.5) & (np.abs(local) < 3 * half).all(1)
+    inside = obb.within(torch.from_numpy(means).float()).numpy()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, (i, j), name in zip(axes, ((0, 1), (0, 2)), ("top (box x, y)", "side (box x, z)"), strict=True):
+        for sel, colour in ((keep & ~inside, "0.6"), (keep & inside, "tab:red")):
+            ax.scatter(local[sel, i], local[sel, j], s=0.5, c=colour)
+        ax.add_patch(plt.Rectangle((-half[i], -half[j]), 2 * half[i], 2 * half[j], fill=False, color="k"))
+        ax.set_aspect("equal")
+        ax.set_title(name)
+    fig.suptitle(box["flags"], fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def cmd_find_box(args) -> None:
     config = Path(args.config)
     splats = _ckpt_splats(config)
     c2w = model_frame_cameras(config.parent, Path(args.data))
-    res = find_box(splats.means.double().numpy(), splats.opacities[:, 0].double().numpy(), c2w, args.pick)
+    means, opac = splats.means.double().numpy(), splats.opacities[:, 0].double().numpy()
+    res = find_box(means, opac, c2w, args.pick)
     Path(args.out).write_text(json.dumps(res, indent=2))
+    if args.plot:
+        plot_box(means, opac, res, Path(args.plot))
     print(res["flags"])
 
 
@@ -357,6 +389,7 @@ def main() -> None:
     p.add_argument("data")
     p.add_argument("out")
     p.add_argument("--pick", choices=["round", "elongated", "largest"], default="round")
+    p.add_argument("--plot", default=None, help="also draw the box over the Gaussians into this PNG")
     p = sub.add_parser("squash-cage")
     p.add_argument("cage")
     p.add_argument("box")

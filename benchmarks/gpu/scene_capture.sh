@@ -15,9 +15,10 @@
 #      (the learned source cage squashed to 0.6 of its height and widened 1.25x about its base);
 #   4. checks (outside-box Gaussians bitwise equal, support and base displacement), renders of
 #      training cameras before/after with zooms on the contact region, ns-export of each run.
-# OUT_DIR gets at most 8 files: scene_capture_log.txt, box.json, checks.json, renders_full.png,
-# renders_zoom.png, reports.json, exports.json, and object_export.ply (the deformed object cropped
-# by ns-export's --obb, when it is under 16 MiB).
+# OUT_DIR gets at most 8 files: scene_capture_log.txt, box.json, box.png (the box over the
+# Gaussians, top and side), checks.json, renders_full.png, renders_zoom.png, reports.json (the
+# deformations' reports and the ns-export counts), and object_export.ply (the deformed object
+# cropped by ns-export's --obb, when it is under 16 MiB).
 set -u
 cd "$(dirname "$0")/../.."
 OUT_DIR=$(mkdir -p "${1:?usage: scene_capture.sh OUT_DIR [DATA]}" && cd "$1" && pwd)
@@ -57,7 +58,7 @@ c, r, s = ([float(v) for v in x.split()] for x in ("$OBB_CENTER", "$OBB_ROTATION
 json.dump({"center": c, "rotation": r, "scale": s, "given": True}, open(sys.argv[1], "w"), indent=2)
 PY
 else
-  run $PY benchmarks/gpu/scene_capture.py find-box "$SRC" "$DATA" "$BOX" --pick "$PICK" || exit 1
+  run $PY benchmarks/gpu/scene_capture.py find-box "$SRC" "$DATA" "$BOX" --pick "$PICK" --plot "$OUT_DIR/box.png" || exit 1
 fi
 read -r C R S < <($PY -c "
 import json; b = json.load(open('$BOX'))
@@ -115,16 +116,18 @@ run ns-export gaussian-splat --load-config "$MUG" --output-dir "$WORK/export_obj
   --obb-center ${C//,/ } --obb-rotation ${R//,/ } --obb-scale $BIG
 PLY=$WORK/export_object/splat.ply
 if [ -f "$PLY" ] && [ "$(stat -c %s "$PLY")" -lt 16000000 ]; then cp "$PLY" "$OUT_DIR/object_export.ply"; fi
-$PY - "$OUT_DIR/exports.json" "${EXPORTS[@]}" "object=$PLY" <<'PY'
+$PY - "$OUT_DIR/reports.json" "${EXPORTS[@]}" "object=$PLY" <<'PY'
 import json, os, sys
 from plyfile import PlyData
+reports = json.load(open(sys.argv[1]))
 out = {}
 for spec in sys.argv[2:]:
     label, path = spec.split("=", 1)
     if os.path.exists(path):
         ply = PlyData.read(path)
         out[label] = {"path": path, "bytes": os.path.getsize(path), "gaussians": ply["vertex"].count}
-json.dump(out, open(sys.argv[1], "w"), indent=2)
+reports["ns_export"] = out
+json.dump(reports, open(sys.argv[1], "w"), indent=2)
 print(json.dumps(out))
 PY
 say "done; files: $(ls "$OUT_DIR" | tr '\n' ' ')"
