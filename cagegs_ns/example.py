@@ -1,21 +1,22 @@
-"""A built-in procedural example, no downloads: a textured chair of Gaussians, a target mesh, a run.
+"""The built-in procedural example, no downloads: a textured chair of Gaussians in a small scene, a
+target mesh.
 
 - `make_procedural_splats`: flat anisotropic Gaussians on the surface of a chair made of boxes
   (seat, back, four legs), oriented along the surface, with a checkerboard colour in features_dc
   and small random SH rest coefficients.
+- `make_procedural_scene`: the chair standing on a floor, with a wall and a crate, each textured;
+  which Gaussians belong to which part, and an oriented box around the chair.
 - `make_procedural_target_mesh`: the same chair with a taller back, longer legs and a wider seat.
-- `make_example_run`: a small nerfstudio dataset of point-splat renders of the Gaussians and a real
-  splatfacto source run (config.yml + nerfstudio_models/step-*.ckpt written by nerfstudio's own
-  `Trainer.save_checkpoint`), on the CPU.
+- `write_views_dataset`: a small nerfstudio dataset of point-splat renders of Gaussians (the source
+  run itself is written by `cagegs_ns.ns.example_run`).
 
-Frame: y up, the chair centred on the origin, about 1.4 units tall. Importing this module does not
-import nerfstudio (only `make_example_run` does).
+Frame: y up, the chair centred on the origin, about 1.4 units tall, its feet on the floor.
+Importing this module does not import nerfstudio.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 from dataclasses import dataclass
@@ -25,21 +26,23 @@ import numpy as np
 import torch
 
 from cagegs_ns.eval.cameras import focal_from_fov, framing_distance, look_at
-from cagegs_ns.offline_weights import ALEXNET_FILE, ensure_offline_alexnet
 from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import GAUSS_PARAM_NAMES, Splats
-
-logger = logging.getLogger(__name__)
 
 SH_C0 = 0.28209479177387814
 
 __all__ = [
+    "PART_CLUTTER",
+    "PART_FLOOR",
+    "PART_OBJECT",
     "ChairShape",
-    "ensure_offline_alexnet",
-    "make_example_run",
+    "OrientedBoxParams",
+    "ProceduralScene",
+    "make_procedural_scene",
     "make_procedural_splats",
     "make_procedural_target_mesh",
     "render_point_splat",
+    "rpy_matrix",
     "write_views_dataset",
 ]
 
@@ -83,19 +86,31 @@ TARGET_SHAPE = ChairShape(seat_width=1.05, leg_height=0.55, back_height=1.4)
 """The default target: taller back, longer legs, wider seat."""
 
 
+def _box_faces(boxes: np.ndarray, skip: tuple[tuple[int, float], ...] = ()):
+    """The 6B faces of boxes: box index, normal axis, normal sign and area per face ([6B] each).
+
+    Faces whose (axis, sign) is in ``skip`` get zero area (e.g. ``((1, -1.0),)``: no bottom faces).
+    """
+    half = boxes[:, 1]
+    b_idx, axis, sign = np.meshgrid(np.arange(len(boxes)), np.arange(3), np.array([-1.0, 1.0]), indexing="ij")
+    b_idx, axis, sign = b_idx.ravel(), axis.ravel(), sign.ravel()  # one row per face [6B]
+    area = 4.0 * half[b_idx, (axis + 1) % 3] * half[b_idx, (axis + 2) % 3]
+    for ax, sg in skip:
+        area = np.where((axis == ax) & (sign == sg), 0.0, area)
+    return b_idx, axis, sign, area
+
+
 def _sample_box_surfaces(
-    boxes: np.ndarray, n: int, rng: np.random.Generator
+    boxes: np.ndarray, n: int, rng: np.random.Generator, skip: tuple[tuple[int, float], ...] = ()
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-uniform samples on the surfaces of boxes.
+    """Area-uniform samples on the surfaces of boxes (faces listed in ``skip`` left out, see `_box_faces`).
 
     Returns:
         points [N, 3], normal axis [N] (0..2), normal sign [N] (+-1).
     """
     centre, half = boxes[:, 0], boxes[:, 1]  # [B, 3]
-    b_idx, axis, sign = np.meshgrid(np.arange(len(boxes)), np.arange(3), np.array([-1.0, 1.0]), indexing="ij")
-    b_idx, axis, sign = b_idx.ravel(), axis.ravel(), sign.ravel()  # one row per face [6B]
+    b_idx, axis, sign, area = _box_faces(boxes, skip)
     ax_b, ax_c = (axis + 1) % 3, (axis + 2) % 3
-    area = 4.0 * half[b_idx, ax_b] * half[b_idx, ax_c]
     face = rng.choice(len(area), size=n, p=area / area.sum())
     bi, a, s, ab, ac = b_idx[face], axis[face], sign[face], ax_b[face], ax_c[face]
     rows = np.arange(n)
@@ -106,13 +121,21 @@ def _sample_box_surfaces(
     return pts, a, s
 
 
-def _checker_rgb(pts: np.ndarray, rng: np.random.Generator, cell: float = 0.15) -> np.ndarray:
-    """[N, 3] checkerboard colours (two colours plus a stripe tint along y) in [0, 1]."""
+CHAIR_COLOURS = ((0.80, 0.22, 0.15), (0.95, 0.88, 0.70))
+"""The chair's two checkerboard colours (red, cream)."""
+
+
+def _checker_rgb(
+    pts: np.ndarray,
+    rng: np.random.Generator,
+    cell: float = 0.15,
+    colours: tuple[tuple[float, float, float], tuple[float, float, float]] = CHAIR_COLOURS,
+    stripe_axis: int = 1,
+) -> np.ndarray:
+    """[N, 3] checkerboard colours (two colours plus a stripe tint along one axis) in [0, 1]."""
     parity = np.floor(pts / cell).astype(np.int64).sum(axis=1) % 2
-    a = np.array([0.80, 0.22, 0.15])
-    b = np.array([0.95, 0.88, 0.70])
-    rgb = np.where(parity[:, None] == 1, a, b)
-    stripe = 0.08 * np.sin(pts[:, 1:2] * 40.0)
+    rgb = np.where(parity[:, None] == 1, np.array(colours[0]), np.array(colours[1]))
+    stripe = 0.08 * np.sin(pts[:, stripe_axis : stripe_axis + 1] * 40.0)
     return np.clip(rgb + stripe + rng.normal(0, 0.02, rgb.shape), 0.02, 0.98)
 
 
@@ -143,8 +166,22 @@ def make_procedural_splats(
     if n < 1:
         raise ValueError(f"n must be positive, got {n}")
     rng = np.random.default_rng(seed)
-    boxes = (shape or ChairShape()).boxes()
-    pts, axis, sign = _sample_box_surfaces(boxes, n, rng)
+    return _box_surface_gaussians((shape or ChairShape()).boxes(), n, sh_degree, rng)
+
+
+def _box_surface_gaussians(
+    boxes: np.ndarray,
+    n: int,
+    sh_degree: int,
+    rng: np.random.Generator,
+    skip: tuple[tuple[int, float], ...] = (),
+    cell: float = 0.15,
+    colours: tuple[tuple[float, float, float], tuple[float, float, float]] = CHAIR_COLOURS,
+    stripe_axis: int = 1,
+) -> Splats:
+    """N flat textured Gaussians on the faces of boxes ([B, 2, 3] centre, half extents); see
+    `make_procedural_splats`. ``skip`` leaves faces out (see `_box_faces`)."""
+    pts, axis, sign = _sample_box_surfaces(boxes, n, rng, skip)
     rows = np.arange(n)
     normal = np.zeros((n, 3))
     normal[rows, axis] = sign
@@ -155,12 +192,10 @@ def make_procedural_splats(
     u1 = np.cos(theta) * t1 + np.sin(theta) * t2
     u2 = np.cross(normal, u1)
     rot = np.stack([u1, u2, normal], axis=2)  # columns: local axes
-    half = boxes[:, 1]
-    area = (8 * (half[:, 0] * half[:, 1] + half[:, 1] * half[:, 2] + half[:, 0] * half[:, 2])).sum()
-    spacing = math.sqrt(area / n)
+    spacing = math.sqrt(float(_box_faces(boxes, skip)[3].sum()) / n)
     tangent = spacing * rng.uniform(0.5, 0.9, (n, 2))
     scales = np.log(np.concatenate([tangent, tangent[:, :1] * 0.1], axis=1))
-    rgb = _checker_rgb(pts, rng)
+    rgb = _checker_rgb(pts, rng, cell, colours, stripe_axis)
     opacity = rng.uniform(0.6, 0.95, (n, 1))
     k = (sh_degree + 1) ** 2
     rest = rng.normal(0.0, 0.02, (n, k - 1, 3))
@@ -196,6 +231,163 @@ def make_procedural_target_mesh(shape: ChairShape | None = None):
         box.apply_translation(centre)
         parts.append(box)
     return trimesh.util.concatenate(parts)
+
+
+# --------------------------------------------------------------------------------------------------
+# a scene: the chair on a floor, with a wall and a crate
+# --------------------------------------------------------------------------------------------------
+
+PART_OBJECT, PART_FLOOR, PART_CLUTTER = 0, 1, 2
+"""Labels of `ProceduralScene.part`: the object (the chair), the floor it stands on, other things."""
+
+
+def rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+    """[3, 3] rotation of roll, pitch, yaw in radians: Rz(yaw) Ry(pitch) Rx(roll), as nerfstudio's
+    ``OrientedBox.from_params`` builds it (viser's ``SO3.from_rpy_radians``)."""
+    cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
+    cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
+    cy, sy = math.cos(rpy[2]), math.sin(rpy[2])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+@dataclass(frozen=True)
+class OrientedBoxParams:
+    """An oriented box in the parameters of nerfstudio's ``OrientedBox.from_params`` (and of
+    ``ns-export``'s ``--obb-center --obb-rotation --obb-scale``)."""
+
+    center: tuple[float, float, float]
+    """Centre of the box (world frame)."""
+    rotation: tuple[float, float, float]
+    """Roll, pitch, yaw in radians (see `rpy_matrix`)."""
+    scale: tuple[float, float, float]
+    """Full side lengths along the box's own axes."""
+
+    def within(self, points: np.ndarray | torch.Tensor) -> np.ndarray:
+        """[P] bool: points strictly inside the box (as ``OrientedBox.within``)."""
+        pts = np.asarray(points.detach().cpu() if isinstance(points, torch.Tensor) else points, np.float64)
+        local = (pts - np.asarray(self.center)) @ rpy_matrix(self.rotation)  # R^T (p - c), as rows
+        return (np.abs(local) < np.asarray(self.scale) / 2).all(axis=1)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min xyz, max xyz) of the box's axis-aligned bounding box in the world frame."""
+        half = np.abs(rpy_matrix(self.rotation)) @ (np.asarray(self.scale) / 2)
+        return np.asarray(self.center) - half, np.asarray(self.center) + half
+
+
+@dataclass
+class ProceduralScene:
+    """The built-in scene: a textured chair standing on a floor, with a wall and a crate.
+
+    Every part is made of flat splatfacto Gaussians on its surfaces. The floor is the plane
+    y = `floor_height` (y up); the chair stands on it with its feet.
+    """
+
+    splats: Splats
+    """All Gaussians: the chair first, then the floor, the wall and the crate."""
+    part: np.ndarray
+    """[N] int8 label per Gaussian: `PART_OBJECT`, `PART_FLOOR` or `PART_CLUTTER`."""
+    object_box: OrientedBoxParams
+    """An oriented box around the chair that also holds a thin slice of the floor under it (as a box
+    drawn around an object in ``ns-viewer`` would)."""
+    floor_height: float
+    """y of the floor's top surface."""
+
+    @property
+    def object_mask(self) -> np.ndarray:
+        """[N] bool: Gaussians of the chair."""
+        return self.part == PART_OBJECT
+
+    @property
+    def floor_mask(self) -> np.ndarray:
+        """[N] bool: Gaussians of the floor."""
+        return self.part == PART_FLOOR
+
+    @property
+    def clutter_mask(self) -> np.ndarray:
+        """[N] bool: Gaussians of the wall and the crate."""
+        return self.part == PART_CLUTTER
+
+    def crop_box(self, clearance: float = 0.01) -> tuple[float, float, float, float, float, float]:
+        """An axis-aligned ``--crop-box`` (xmin ymin zmin xmax ymax zmax) around the chair: the object
+        box's bounds with its floor slice cut off (its bottom ``clearance`` above the floor), so
+        that it selects chair Gaussians only."""
+        lo, hi = self.object_box.bounds()
+        lo = lo.copy()
+        lo[1] = max(lo[1], self.floor_height + clearance)
+        return (*(float(v) for v in lo), *(float(v) for v in hi))
+
+
+def make_procedural_scene(
+    n: int = 24_000,
+    sh_degree: int = 3,
+    seed: int = 0,
+    shape: ChairShape | None = None,
+) -> ProceduralScene:
+    """The procedural chair (`make_procedural_splats`) on a floor, with a wall behind it and a crate
+    beside it, each textured differently.
+
+    The chair gets half of the Gaussians, the floor a quarter, the wall and the crate an eighth
+    each. The floor has Gaussians on its top surface only and the crate none on its bottom, as a
+    capture sees them.
+
+    Args:
+        n: total number of Gaussians N (at least 8).
+        sh_degree: 0..3.
+        seed: random seed.
+        shape: chair dimensions (default `ChairShape()`).
+
+    Returns:
+        The scene (float32 Gaussians in the chair's frame: y up, the chair's bbox centred on the
+        origin, its feet on the floor).
+    """
+    if n < 8:
+        raise ValueError(f"a scene needs at least 8 Gaussians, got {n}")
+    shape = shape or ChairShape()
+    n_obj, n_floor, n_wall = n // 2, n // 4, n // 8
+    n_crate = n - n_obj - n_floor - n_wall
+    chair = make_procedural_splats(n_obj, sh_degree, seed, shape)
+    boxes = shape.boxes()
+    lo = (boxes[:, 0] - boxes[:, 1]).min(axis=0)
+    hi = (boxes[:, 0] + boxes[:, 1]).max(axis=0)
+    floor_y = float(lo[1])
+    size = float((hi - lo).max())
+    rng = np.random.default_rng([seed, 1])
+    floor = np.array([[(0.0, floor_y - 0.05, 0.0), (1.5 * size, 0.05, 1.5 * size)]])
+    wall = np.array([[(0.0, floor_y + 0.65 * size, -1.15 * size), (1.5 * size, 0.65 * size, 0.05)]])
+    crate_half = 0.2 * size
+    crate = np.array([[(0.95 * size, floor_y + crate_half, 0.45 * size), (crate_half,) * 3]])
+    parts = [
+        chair,
+        _box_surface_gaussians(
+            floor, n_floor, sh_degree, rng, skip=_ALL_BUT_TOP, cell=0.3, colours=_FLOOR_COLOURS, stripe_axis=0
+        ),
+        _box_surface_gaussians(wall, n_wall, sh_degree, rng, cell=0.25, colours=_WALL_COLOURS),
+        _box_surface_gaussians(
+            crate, n_crate, sh_degree, rng, skip=((1, -1.0),), cell=0.1, colours=_CRATE_COLOURS, stripe_axis=0
+        ),
+    ]
+    splats = Splats(**{name: torch.cat([getattr(p, name) for p in parts]) for name in GAUSS_PARAM_NAMES})
+    part = np.concatenate(
+        [np.full(n_obj, PART_OBJECT), np.full(n_floor, PART_FLOOR), np.full(n_wall + n_crate, PART_CLUTTER)]
+    ).astype(np.int8)
+    margin = 0.06 * size
+    box_lo = np.array([lo[0] - margin, floor_y - 0.5 * margin, lo[2] - margin])
+    box_hi = hi + margin
+    box = OrientedBoxParams(
+        center=tuple(round(float(v), 4) for v in (box_lo + box_hi) / 2),
+        rotation=(0.0, 0.0, 0.0),
+        scale=tuple(round(float(v), 4) for v in box_hi - box_lo),
+    )
+    return ProceduralScene(splats=splats, part=part, object_box=box, floor_height=floor_y)
+
+
+_ALL_BUT_TOP = ((0, -1.0), (0, 1.0), (1, -1.0), (2, -1.0), (2, 1.0))
+_FLOOR_COLOURS = ((0.35, 0.40, 0.50), (0.62, 0.66, 0.72))
+_WALL_COLOURS = ((0.55, 0.70, 0.55), (0.80, 0.88, 0.78))
+_CRATE_COLOURS = ((0.50, 0.33, 0.16), (0.72, 0.52, 0.30))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -316,111 +508,3 @@ def write_views_dataset(
     path = data_dir / "transforms.json"
     path.write_text(json.dumps(meta, indent=2))
     return path
-
-
-# --------------------------------------------------------------------------------------------------
-# a real splatfacto source run
-# --------------------------------------------------------------------------------------------------
-
-
-def _ensure_lpips_weights() -> None:
-    """Make sure torch.hub finds AlexNet weights (splatfacto builds LPIPS); write the stub if absent."""
-    hub = Path(torch.hub.get_dir())
-    if not (hub / "checkpoints" / ALEXNET_FILE).exists():
-        logger.warning(
-            "no AlexNet weights under %s: writing an offline stub (LPIPS values are meaningless)", hub
-        )
-        ensure_offline_alexnet(hub.parent)
-
-
-def splatfacto_example_config(
-    data_dir: Path, output_dir: Path, experiment_name: str, timestamp: str, sh_degree: int
-):
-    """nerfstudio's stock splatfacto `TrainerConfig` (a deep copy) set up for the example on the CPU."""
-    from cagegs_ns.ns.config_io import stock_splatfacto_config
-
-    config = stock_splatfacto_config(data_dir, sh_degree)
-    config.machine.device_type = "cpu"
-    config.output_dir = output_dir
-    config.experiment_name = experiment_name
-    config.timestamp = timestamp
-    config.vis = "tensorboard"
-    config.logging.local_writer.enable = False
-    config.logging.profiler = "none"
-    return config
-
-
-def make_example_run(
-    root: str | os.PathLike,
-    n: int = 2000,
-    seed: int = 0,
-    sh_degree: int = 3,
-    experiment_name: str = "example",
-    timestamp: str = "2000-01-01_000000",
-    step: int = 29999,
-) -> Path:
-    """Write a dataset and a real splatfacto run holding the procedural Gaussians, on the CPU.
-
-    Layout: `<root>/data/` (transforms.json, images/) and
-    `<root>/outputs/<experiment_name>/splatfacto/<timestamp>/` (config.yml, dataparser_transforms.json,
-    nerfstudio_models/step-XXXXXXXXX.ckpt, a tensorboard events file). The run is made by nerfstudio
-    itself: the stock splatfacto config, `Trainer.setup()` on the CPU, the model's Gaussian parameters
-    overwritten with `make_procedural_splats(n, sh_degree, seed)`, one zero-gradient optimizer and
-    scheduler step (so the checkpoint holds Adam state and the scheduler's numpy learning rates, like
-    a trained run), then `Trainer.save_checkpoint(step)`. No training iteration is run (that needs
-    CUDA). Needs AlexNet weights for LPIPS; an offline stub is written under torch.hub's folder if
-    they are missing.
-
-    Args:
-        root: folder to write into (created).
-        n: number of Gaussians.
-        seed: random seed of the Gaussians.
-        sh_degree: 0..3.
-        experiment_name: experiment folder name.
-        timestamp: run folder name.
-        step: step number of the checkpoint.
-
-    Returns:
-        The run's config.yml path.
-    """
-    root = Path(root).absolute()
-    splats = make_procedural_splats(n=n, sh_degree=sh_degree, seed=seed)
-    data_dir = root / "data"
-    write_views_dataset(data_dir, splats)
-    _ensure_lpips_weights()
-
-    config = splatfacto_example_config(data_dir, root / "outputs", experiment_name, timestamp, sh_degree)
-    from nerfstudio.utils import writer  # after the configs: importing it first is a circular import
-
-    config.pipeline.model.num_random = max(n, 16)  # only the initial (discarded) random cloud
-    config.save_config()
-    n_writers = len(writer.EVENT_WRITERS)
-    trainer = config.setup(local_rank=0, world_size=1)
-    try:
-        trainer.setup()
-        model = trainer.pipeline.model
-        values = splats.as_dict()
-        if sh_degree == 0:  # splatfacto sh_degree=0 stores logit RGB
-            rgb = (values["features_dc"].double() * SH_C0 + 0.5).clamp(1e-6, 1 - 1e-6)
-            values["features_dc"] = torch.logit(rgb).float()
-        with torch.no_grad():
-            for name in GAUSS_PARAM_NAMES:
-                model.gauss_params[name].data = values[name].to(model.gauss_params[name].dtype).clone()
-        for name in GAUSS_PARAM_NAMES:
-            p = model.gauss_params[name]
-            p.grad = torch.zeros_like(p)
-            trainer.optimizers.optimizers[name].step()  # zero gradient: Adam leaves the values unchanged
-            p.grad = None
-        for scheduler in trainer.optimizers.schedulers.values():
-            scheduler.step()  # the learning rates become numpy scalars, as in a trained run
-        trainer.save_checkpoint(step)
-        outputs = getattr(trainer.pipeline.datamanager, "train_dataparser_outputs", None)
-        if outputs is not None:
-            outputs.save_dataparser_transform(trainer.base_dir / "dataparser_transforms.json")
-    finally:
-        for w in writer.EVENT_WRITERS[n_writers:]:
-            tb = getattr(w, "tb_writer", None)
-            if tb is not None:
-                tb.close()
-        del writer.EVENT_WRITERS[n_writers:]
-    return config.get_base_dir() / "config.yml"

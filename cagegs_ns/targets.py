@@ -469,9 +469,9 @@ def sample_source_points(
     Args:
         splats: the source model.
         num_samples: points to return.
-        crop_box: optional ``(min_xyz, max_xyz)`` (two length-3 sequences or a [2, 3] tensor):
-            only Gaussians inside it are sampled, so a scene with background deforms only the
-            object.
+        crop_box: optional ``(min_xyz, max_xyz)`` (two length-3 sequences or a [2, 3] tensor) or
+            the six numbers ``xmin ymin zmin xmax ymax zmax`` of ``--crop-box``: only Gaussians
+            inside it are sampled, so a scene with background deforms only the object.
         seed: seed of the torch generator used for the draw.
         min_opacity: additionally drop Gaussians with sigmoid(opacity) <= min_opacity.
 
@@ -497,9 +497,12 @@ def sample_source_points(
             else crop_box.detach().cpu().to(torch.float64).numpy(),
             dtype=torch.float64,
         )
+        if box.shape == (6,):  # --crop-box's xmin ymin zmin xmax ymax zmax
+            box = box.reshape(2, 3)
         if box.shape != (2, 3) or not torch.isfinite(box).all():
             raise ValueError(
-                f"crop_box must be (min_xyz, max_xyz) with 3 finite values each, got shape {tuple(box.shape)}"
+                "crop_box must be (min_xyz, max_xyz) with 3 finite values each, or 6 finite numbers, "
+                f"got shape {tuple(box.shape)}"
             )
         if bool((box[0] > box[1]).any()):
             raise ValueError(f"crop_box min {box[0].tolist()} exceeds max {box[1].tolist()}")

@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
 # One-time set-up on a fresh machine: a virtual environment with cagegs_ns, nerfstudio 1.1.5 and
-# gsplat, the system library open3d needs (for ns-export), and an offline AlexNet stub so
-# splatfacto's LPIPS metric can be built without internet. Safe to run again.
+# gsplat, and the system library open3d needs (for ns-export). Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${CAGEGS_VENV:-.venv}
@@ -23,8 +22,4 @@ fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # nerfstudio pins most of the stack; numpy must stay < 2 for it.
 "$VENV/bin/python" -m pip install -q -e ".[dev]"
-
-# Offline AlexNet weights for LPIPS (nerfstudio builds it with every splatfacto model).
-export TORCH_HOME=${TORCH_HOME:-$PWD/.cache/torch_home}
-"$VENV/bin/python" -m cagegs_ns.offline_weights "$TORCH_HOME"
-echo "set-up done: $VENV (TORCH_HOME=$TORCH_HOME)"
+echo "set-up done: $VENV"

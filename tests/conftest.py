@@ -66,12 +66,24 @@ def shared_data() -> Path:
 def example_run(tmp_path_factory, alexnet_stub) -> Path:
     """config.yml of a real splatfacto run (stock format, 2,000 procedural Gaussians, SH degree 3).
 
-    Written once per session by `cagegs_ns.example.make_example_run`; tests must not modify it.
+    Writing it needs no AlexNet weights; `alexnet_stub` is for the tests that build models from it.
+
+    Written once per session by `cagegs_ns.ns.example_run.make_example_run` like a trained run
+    (step 29999, Adam state, numpy learning rates, as `ns-train` writes them); tests must not modify
+    it.
     """
     pytest.importorskip("nerfstudio")
-    from cagegs_ns.example import make_example_run
+    from cagegs_ns.ns.example_run import make_example_run
 
-    return make_example_run(tmp_path_factory.mktemp("example"), n=2000, seed=0, sh_degree=3)
+    return make_example_run(
+        tmp_path_factory.mktemp("example"),
+        n=2000,
+        seed=0,
+        sh_degree=3,
+        timestamp="2000-01-01_000000",
+        step=29999,
+        like_trained=True,
+    )
 
 
 @pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])

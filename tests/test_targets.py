@@ -380,6 +380,11 @@ def test_source_sampling_crop_box_and_non_finite():
     assert pts.shape == (2990, 3) and bool(torch.isfinite(pts).all())
     with pytest.raises(ValueError, match="no source Gaussian lies inside the crop box"):
         sample_source_points(splats, 100, crop_box=([50.0, 50, 50], [60.0, 60, 60]))
+    # the six numbers of --crop-box select the same Gaussians
+    six = sample_source_points(splats, 10**6, crop_box=(5.0, -100, -100, 100.0, 100, 100))
+    assert torch.equal(
+        six, sample_source_points(splats, 10**6, crop_box=([5.0, -100, -100], [100.0, 100, 100]))
+    )
     with pytest.raises(ValueError, match="crop_box min .* exceeds max"):
         sample_source_points(splats, 100, crop_box=([1.0, 1, 1], [0.0, 0, 0]))
     all_nan = splats.replace(means=torch.full_like(means, float("nan")))

@@ -1,8 +1,12 @@
 """``ns-cage-example``: the built-in example, end to end, with nothing downloaded.
 
-It generates a procedural textured splat as a real (stock-format) splatfacto run with a tiny
-dataset, and a procedural target mesh (the same object stretched and bent), then runs
-``ns-cage-deform`` on them and prints the commands that open the result.
+It generates a procedural scene (a textured chair on a floor, with a wall and a crate) as a real
+splatfacto run with a tiny dataset, and a procedural target mesh (the chair with a taller back,
+longer legs and a wider seat), then runs ``ns-cage-deform`` on the chair alone, selected by a box
+around it (the rest of the scene is left as it is), and prints the commands that open the result.
+
+Layout (nerfstudio's): ``<output-dir>/<experiment-name>/`` holds ``data/`` and ``target.obj``, the
+source run ``splatfacto/<timestamp>/`` and the deformed run ``cagegs/<timestamp>/``.
 """
 
 from __future__ import annotations
@@ -18,14 +22,18 @@ from rich.console import Console
 
 @dataclass
 class ExampleCommand:
-    """Build the procedural example (source run + target mesh) and deform it onto the target."""
+    """Build the procedural example scene (source run + target mesh) and deform its chair onto the target."""
 
-    output_dir: Path = Path("outputs/example")
-    """Where the example data, the source run and the deformed run go."""
-    num_gaussians: int = 20_000
-    """Gaussians in the procedural source splat."""
-    steps: int = 600
-    """Cage-learning steps (the full default is longer; the example is kept quick on a CPU)."""
+    output_dir: Path = Path("outputs")
+    """nerfstudio's output root: the example goes to <output-dir>/<experiment-name>/."""
+    experiment_name: str = "example"
+    """Experiment folder of the example's data, source run and deformed run."""
+    num_gaussians: int = 24_000
+    """Gaussians in the procedural scene (half of them on the chair)."""
+    steps: int = 150
+    """Cage-learning steps (fewer than ns-cage-deform's default, to keep the example quick on a CPU)."""
+    refine_steps: int = 100
+    """Steps of the cage-vertex refinement stage that follows learning."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto uses CUDA when it is available."""
     seed: int = 0
@@ -34,22 +42,46 @@ class ExampleCommand:
     """Show full tracebacks on errors."""
 
     def main(self) -> int:
+        from cagegs_ns.io.cache_dirs import keep_tool_caches_private
+
+        keep_tool_caches_private()
         import trimesh  # noqa: F401  (fail early with a clear message if missing)
 
         from cagegs_ns.cli.deform import DeformCommand
-        from cagegs_ns.example import make_example_run, make_procedural_target_mesh
+        from cagegs_ns.example import make_procedural_scene, make_procedural_target_mesh
+        from cagegs_ns.ns.example_run import make_example_run
 
-        console = Console(stderr=True)
-        root = self.output_dir.resolve()
-        root.mkdir(parents=True, exist_ok=True)
-        console.print(f"[bold]example[/bold] building a procedural splatfacto run under {root}")
-        config = make_example_run(root, n=self.num_gaussians, seed=self.seed)
-        target = root / "target.obj"
+        console = Console(stderr=True, highlight=False, soft_wrap=True)
+        experiment = self.output_dir.absolute() / self.experiment_name
+        console.print(f"[bold]example[/bold] building a procedural splatfacto scene under {experiment}")
+        scene = make_procedural_scene(n=self.num_gaussians, seed=self.seed)
+        config = make_example_run(
+            experiment,
+            output_dir=self.output_dir,
+            experiment_name=self.experiment_name,
+            splats=scene.splats,
+        )
+        target = experiment / "target.obj"
         make_procedural_target_mesh().export(target)
-        console.print(f"[bold]example[/bold] source run {config}\n[bold]example[/bold] target mesh {target}")
+        console.print(f"[bold]example[/bold] source run:\n{config}")
+        console.print(f"[bold]example[/bold] target mesh:\n{target}")
         cmd = DeformCommand(load_config=config, target=target, device=self.device, seed=self.seed)
+        select_object(cmd, scene, console)
         cmd.learn.num_steps = self.steps
+        cmd.learn.refine_steps = self.refine_steps
         return cmd.main()
+
+
+def select_object(cmd, scene, console: Console) -> None:
+    """Deform only the scene's chair: the Gaussians in a box around it; the rest stays as it is."""
+    lo_hi = scene.crop_box()
+    cmd.crop_box = lo_hi
+    cmd.outside = "keep"
+    console.print(
+        "[bold]example[/bold] selecting the chair with --crop-box "
+        + " ".join(f"{v:g}" for v in lo_hi)
+        + " --outside keep"
+    )
 
 
 def entrypoint() -> None:

@@ -573,8 +573,12 @@ class MetricUnavailable(CageGSError):
     """A metric whose weights are not on this machine."""
 
 
-def _torch_home() -> Path:
-    return Path(os.environ.get("TORCH_HOME") or Path.home() / ".cache" / "torch")
+def _hub_checkpoints(torch_home: str | os.PathLike | None = None) -> Path:
+    """Where torch.hub keeps downloaded weights: ``<torch_home>/hub/checkpoints``, by default torch's
+    own hub folder (``TORCH_HOME``, ``XDG_CACHE_HOME`` or ``~/.cache/torch``)."""
+    if torch_home is not None:
+        return Path(torch_home) / "hub" / "checkpoints"
+    return Path(torch.hub.get_dir()) / "checkpoints"
 
 
 def _sha256_prefix(path: Path, chunk: int = 1 << 22) -> str:
@@ -596,7 +600,7 @@ def lpips_status(torch_home: str | os.PathLike | None = None) -> tuple[bool, str
     Returns:
         (available, reason): reason says what is missing when not available.
     """
-    path = Path(torch_home or _torch_home()) / "hub" / "checkpoints" / ALEXNET_FILE
+    path = _hub_checkpoints(torch_home) / ALEXNET_FILE
     how = (
         'download it once on a machine with internet (python -c "import torchvision; '
         "torchvision.models.alexnet(weights='IMAGENET1K_V1')\") and copy it there"
