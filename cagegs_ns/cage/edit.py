@@ -153,6 +153,7 @@ class CageField:
             The number of folded Gaussians and the sorted indices of the offending vertices: for
             each folded Gaussian the displaced vertex with the largest ‖∇φ_v‖·‖D_v‖ there.
         """
+        jacobian = jacobian.to(self._eye.dtype)
         jac_lam = torch.lerp(self._eye.expand_as(jacobian), jacobian, float(lam))
         bad = (det3(jac_lam) <= 0) & ~self.frozen
         count = int(bad.sum())
