@@ -303,6 +303,23 @@ def _axis_candidates(up: str) -> list[tuple[str, int, float]]:
     return [(f"{'+' if sign > 0 else '-'}{key}", _AXIS_INDEX[key], sign)]
 
 
+def _refit_plane(pts: Tensor, normal: Tensor, offset: float, axis: Tensor, t: float, cos_tilt: float):
+    """Two least-squares refits of a plane on its inliers (within ``t``); None when it tilts away
+    from ``axis`` by more than allowed. Returns (normal, offset, signed distances)."""
+    for _ in range(2):
+        d = pts @ normal - offset
+        inl = pts[d.abs() < t]
+        if inl.shape[0] < 3:
+            break
+        centre = inl.mean(0)
+        _, _, vh = torch.linalg.svd(inl - centre, full_matrices=False)
+        cand = vh[-1] if float(vh[-1] @ axis) >= 0 else -vh[-1]
+        if float(cand @ axis) < cos_tilt:
+            return None
+        normal, offset = cand, float(centre @ cand)
+    return normal, offset, pts @ normal - offset
+
+
 def fit_support_plane(
     points: Tensor,
     box: Box,
@@ -310,10 +327,12 @@ def fit_support_plane(
     threshold: float = 0.015,
     max_tilt_deg: float = 30.0,
     low_fraction: float = 0.4,
-    min_fraction: float = 0.03,
+    min_fraction: float = 0.01,
     min_points: int = 30,
     layer_contrast: float = 3.0,
+    min_span: float = 0.85,
     trials: int = 256,
+    top_planes: int = 16,
     max_points: int = 20_000,
     seed: int = 0,
 ) -> SupportPlane | None:
@@ -323,9 +342,12 @@ def fit_support_plane(
     Gaussians of the lowest ``low_fraction`` of the box's height range along a, keeps those within
     ``max_tilt_deg`` of perpendicular to a, and counts the box's Gaussians within ``threshold`` x the
     box's extent along a, less twice the count in the slab just above it (a support is a dense
-    layer, not a slice through a curved surface). The best plane wins (an object lies on its
-    positive side); two least-squares refits on its inliers give the normal; the support layer's tolerance is
-    max(threshold x extent, 3 robust standard deviations of the inliers' residuals).
+    layer, not a slice through a curved surface). The ``top_planes`` best draws are refitted by least
+    squares on their inliers; a plane counts when it is such a layer and reaches across the box (an
+    object's own flat face, a chair's seat or back, ends inside the box; the floor under it goes on
+    beyond the box's faces); the lowest counting plane along a is that axis' support, and the axis
+    with the best layer wins. The support layer's tolerance is max(threshold x extent, 3 robust
+    standard deviations of the inliers' residuals).
 
     Args:
         points: [M, 3] means of the box's Gaussians (model frame).
@@ -339,7 +361,10 @@ def fit_support_plane(
         layer_contrast: a support holds at least this many times more Gaussians within the threshold
             than in the slab of the same thickness right above it (a curved surface or a blob does
             not).
+        min_span: a support reaches across the box: its inliers span at least this fraction of the
+            box's edges along both of the plane's other axes (2 %-98 % quantiles).
         trials: RANSAC draws per axis.
+        top_planes: distinct best-scoring draws per axis refitted and checked.
         max_points: at most this many Gaussians (a seeded random subset) are scored.
         seed: RANSAC seed.
 
@@ -360,7 +385,7 @@ def fit_support_plane(
     rot = box.rotation_matrix
     size = box.size
     cos_tilt = math.cos(math.radians(max_tilt_deg))
-    best: tuple[int, str, Tensor, float, float] | None = None
+    best: tuple[int, str, Tensor, float, float, int] | None = None
     for name, axis_idx, sign in _axis_candidates(up):
         a = rot[:, axis_idx] * sign
         h = pts @ a
@@ -372,6 +397,20 @@ def fit_support_plane(
         if low.numel() < 3:
             continue
         pick = low[torch.randint(low.numel(), (trials, 3), generator=gen)]
+        # Half the draws take their 2nd and 3rd point from the slab of the 1st one's height: a thin
+        # support under a large object is then found as surely as a wide one.
+        hs = h[low]
+        order = torch.argsort(hs)
+        hs_sorted = hs[order]
+        half_n = trials // 2
+        first = torch.randint(low.numel(), (half_n,), generator=gen)
+        lo_i = torch.searchsorted(hs_sorted, hs[first] - t)
+        hi_i = torch.searchsorted(hs_sorted, hs[first] + t)
+        span_i = (hi_i - lo_i).clamp(min=1)
+        for col in (1, 2):
+            r = (torch.rand(half_n, generator=gen, dtype=torch.float64) * span_i).long()
+            pick[:half_n, col] = low[order[(lo_i + r).clamp(max=low.numel() - 1)]]
+        pick[:half_n, 0] = low[first]
         p0, p1, p2 = pts[pick[:, 0]], pts[pick[:, 1]], pts[pick[:, 2]]
         n = torch.linalg.cross(p1 - p0, p2 - p0)
         norm = n.norm(dim=1)
@@ -385,32 +424,39 @@ def fit_support_plane(
         dist = pts @ n.T - (p0 * n).sum(1)[None, :]  # [m, trials]
         # A support is a layer: far denser than the slab of the same thickness right above it.
         counts = (dist.abs() < t).sum(0) - 2 * ((dist >= t) & (dist < 3 * t)).sum(0)
-        k = int(torch.argmax(counts))
-        normal, offset = n[k], float(p0[k] @ n[k])
-        for _ in range(2):  # least-squares refit on the inliers
-            d = pts @ normal - offset
-            inl = pts[d.abs() < t]
-            if inl.shape[0] < 3:
+        others = [i for i in range(3) if i != axis_idx]
+        found = None
+        seen: list[tuple[Tensor, float]] = []
+        for k in torch.argsort(counts, descending=True).tolist():
+            if len(seen) >= top_planes or int(counts[k]) <= 0:
                 break
-            centre = inl.mean(0)
-            _, _, vh = torch.linalg.svd(inl - centre, full_matrices=False)
-            cand = vh[-1]
-            cand = cand if float(cand @ a) >= 0 else -cand
-            if float(cand @ a) < cos_tilt:
-                break
-            normal, offset = cand, float(centre @ cand)
-        d = pts @ normal - offset
-        inliers = int((d.abs() < t).sum())
-        above = int(((d >= t) & (d < 3 * t)).sum())
-        if inliers < max(min_points, min_fraction * m) or inliers < layer_contrast * above:
-            continue
-        if best is None or inliers - 2 * above > best[0] - 2 * best[5]:
-            resid = d[d.abs() < t]
-            sigma = 1.4826 * float(resid.abs().median()) if resid.numel() else 0.0
-            best = (inliers, name, normal, offset, max(t, 3.0 * sigma), above)
+            off_k = float(p0[k] @ n[k])
+            if any(float(n[k] @ sn) > 0.995 and abs(off_k - so) < t for sn, so in seen):
+                continue  # the same plane drawn again
+            seen.append((n[k], off_k))
+            plane = _refit_plane(pts, n[k], off_k, a, t, cos_tilt)
+            if plane is None:
+                continue
+            normal, offset, d = plane
+            inl = d.abs() < t
+            inliers = int(inl.sum())
+            above = int(((d >= t) & (d < 3 * t)).sum())
+            if inliers < max(min_points, min_fraction * m) or inliers < layer_contrast * above:
+                continue
+            # A support goes on beyond the object: the box's side faces cut it.
+            local = (pts[inl] - box.center_tensor) @ rot[:, others]
+            spread = torch.quantile(local, 0.98, dim=0) - torch.quantile(local, 0.02, dim=0)
+            if bool((spread < min_span * size[others]).any()):
+                continue
+            if found is None or offset < found[3] - t:  # the lowest such layer
+                resid = d[inl]
+                sigma = 1.4826 * float(resid.abs().median()) if resid.numel() else 0.0
+                found = (inliers - 2 * above, name, normal, offset, max(t, 3.0 * sigma), inliers)
+        if found is not None and (best is None or found[0] > best[0]):
+            best = found
     if best is None:
         return None
-    inliers, name, normal, offset, tol, _ = best
+    _, name, normal, offset, tol, inliers = best
     scale_up = m_all / m
     return SupportPlane(normal.clone(), offset, tol, int(round(inliers * scale_up)), name)
 

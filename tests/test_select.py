@@ -280,3 +280,20 @@ def test_box_on_a_bare_floor_is_an_error(scene):
     box = OrientedBox.from_flags((-0.8, 0.1, 0.8), (0, 0, 0), (0.4, 0.4, 0.4))
     with pytest.raises(CageGSError, match="lie above its support plane .* the box holds no object"):
         select_object(splats.means, splats.opacities, box)
+
+
+def test_built_in_example_scene_floor_is_the_support():
+    """The chair of the built-in example: its seat and back are planar layers too, but only the floor
+    reaches across the box."""
+    from cagegs_ns.example import make_procedural_scene
+
+    scene = make_procedural_scene()
+    b = scene.object_box
+    box = OrientedBox.from_flags(b.center, b.rotation, b.scale)
+    sel = select_object(scene.splats.means, scene.splats.opacities, box)
+    assert sel.plane is not None and sel.plane.axis == "+y" and not sel.warnings
+    assert abs(sel.plane.offset - scene.floor_height) < 0.01
+    floor, chair = torch.from_numpy(scene.floor_mask), torch.from_numpy(scene.object_mask)
+    assert (sel.in_box & floor).any() and not (sel.moving & floor).any()
+    assert float(sel.moving[chair].double().mean()) > 0.95
+    assert torch.equal(sel.in_box, torch.from_numpy(b.within(scene.splats.means)))
