@@ -566,6 +566,7 @@ def test_training_steps_are_cuda_graph_safe(monkeypatch):
     copy) nor read values back (a sync). Every aten op of the network steps (frozen and not) and
     of the refinement steps is recorded on the CPU, with the CUDA formulation of the losses;
     the optimiser's own CPU path is exempt (on CUDA it runs capturable)."""
+    import inspect
     import traceback
 
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -583,12 +584,21 @@ def test_training_steps_are_cuda_graph_safe(monkeypatch):
             self.ops.append(name)
             if any(k in name for k in SYNCING_OPS):
                 stack = traceback.extract_stack()
-                if not any("torch/optim" in f.filename for f in stack):
+                if not any(_in_optimizer(f) for f in stack):
                     here = [
                         f"{f.filename.split('/')[-1]}:{f.lineno}" for f in stack if "cagegs_ns" in f.filename
                     ]
                     self.bad.append(f"{name} at {' <- '.join(here[-3:])}")
             return func(*args, **(kwargs or {}))
+
+    # the optimiser's CPU path: torch.optim's, or learn's own copy of it for CPU parameters
+    cpu_adam_lines, cpu_adam_start = inspect.getsourcelines(learn_mod._CpuAdam.step)
+    cpu_adam = range(cpu_adam_start, cpu_adam_start + len(cpu_adam_lines))
+
+    def _in_optimizer(frame) -> bool:
+        if "torch/optim" in frame.filename:
+            return True
+        return frame.filename == learn_mod.__file__ and frame.lineno in cpu_adam
 
     rec = Recorder()
     calls = {"network": 0, "refine": 0}

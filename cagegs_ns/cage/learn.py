@@ -134,7 +134,11 @@ class LearnedCages:
         chamfer_before: Chamfer distance of source vs target, normalised frame.
         chamfer_after: Chamfer distance of deformed source vs target, normalised frame.
         timings: seconds per stage (``setup``, ``learn`` (both stages), ``refine`` (the second
-            stage alone), ``eval``, ``total``) and ``per_step`` (one network step).
+            stage alone), ``eval``, ``total``), ``per_step`` (one network step), the set-up's
+            phases (``setup.inputs``, ``setup.template``, ``setup.network``, ``setup.optimizer``,
+            ``setup.subsets``, ``setup.mvc_pool``) and per stage (``warmup``, ``network``,
+            ``refine``) its first step (``<stage>.first_step``) and, on CUDA, the step that
+            captured its graph (``<stage>.capture``).
         source_center, source_scale, target_center, target_scale: the normalisations
             (``normalised = (world - center) / scale``).
         outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
@@ -248,6 +252,26 @@ GRAPH_WARMUP = 3
 """Eager steps of a stage (on a side stream) before its step is captured as a CUDA graph."""
 
 
+def _sync(cuda: bool) -> None:
+    if cuda:
+        torch.cuda.synchronize()
+
+
+class _Lap:
+    """Seconds between successive ``lap`` calls, CUDA-synchronised on a GPU (set-up phases only)."""
+
+    def __init__(self, device: torch.device, seconds: dict[str, float]) -> None:
+        self.cuda, self.seconds = device.type == "cuda", seconds
+        _sync(self.cuda)
+        self.t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        _sync(self.cuda)
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self.t
+        self.t = now
+
+
 class _Stepper:
     """Runs one stage's training step, eagerly or as a replayed CUDA graph.
 
@@ -266,12 +290,26 @@ class _Stepper:
         self.calls = 0
         self.failed: str | None = None
         self.replayed = False
+        self.seconds: dict[str, float] = {}
+        """Wall seconds of the first call (``first_step``) and of the capturing one (``capture``)."""
 
     def release(self) -> None:
         """Frees the captured graph and its memory (the stage is over)."""
         self.graph, self.out = None, None
 
     def __call__(self, values: dict[str, Tensor | float]) -> Tensor:
+        timed = self.calls == 0 or (self.use_graph and self.calls == GRAPH_WARMUP and self.graph is None)
+        if not timed:
+            return self._call(values)
+        label = "first_step" if self.calls == 0 else "capture"
+        _sync(self.use_graph)
+        t0 = time.perf_counter()
+        out = self._call(values)
+        _sync(self.use_graph)
+        self.seconds[label] = time.perf_counter() - t0
+        return out
+
+    def _call(self, values: dict[str, Tensor | float]) -> Tensor:
         for key, value in values.items():
             if isinstance(value, Tensor):
                 self.inputs[key].copy_(value)
@@ -435,10 +473,63 @@ def _refine_deformed_cage(
     return verts.detach(), stepper
 
 
-def _adam(groups: list[dict], use_graph: bool, device: torch.device) -> torch.optim.Adam:
-    """Adam; for a CUDA-graphed step capturable, with each group's learning rate a device tensor
-    (so that the schedule reaches the replayed step)."""
+class _CpuAdam:
+    """``torch.optim.Adam`` with its default settings on CPU parameters: the same single-tensor
+    update, op for op (so the same bits), without ``torch.optim``, whose optimizers import
+    ``torch._dynamo`` when they are built and at every step (seconds on a cold start)."""
+
+    def __init__(self, groups: list[dict], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.param_groups = [{**g, "params": list(g["params"])} for g in groups]
+        self.betas, self.eps = betas, eps
+        self.state: dict[Tensor, dict[str, Tensor]] = {}
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for group in self.param_groups:
+            for p in group["params"]:
+                if set_to_none:
+                    p.grad = None
+                elif p.grad is not None:
+                    p.grad.detach_().zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        for group in self.param_groups:
+            lr = group["lr"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state.get(p)
+                if state is None:
+                    state = self.state[p] = {
+                        "step": torch.tensor(0.0, dtype=_scalar_dtype()),
+                        "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                        "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+                    }
+                grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
+                state["step"] += 1
+                exp_avg.lerp_(grad, 1 - beta1)
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                step = state["step"].item()
+                bias_correction1 = 1 - beta1**step
+                bias_correction2 = 1 - beta2**step
+                step_size = lr / bias_correction1
+                bias_correction2_sqrt = bias_correction2**0.5
+                denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+                p.addcdiv_(exp_avg, denom, value=-step_size)
+
+
+def _scalar_dtype() -> torch.dtype:
+    """The dtype of Adam's step counter (``torch.optim.optimizer._get_scalar_dtype``)."""
+    return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
+
+
+def _adam(groups: list[dict], use_graph: bool, device: torch.device):
+    """Adam: on the CPU :class:`_CpuAdam`; for a CUDA-graphed step ``torch.optim.Adam`` capturable,
+    with each group's learning rate a device tensor (so that the schedule reaches the replayed step)."""
     if not use_graph:
+        if device.type == "cpu":
+            return _CpuAdam(groups)
         return torch.optim.Adam(groups)
     optim = torch.optim.Adam(groups, capturable=True)
     for g in optim.param_groups:
@@ -493,16 +584,22 @@ def learn_cages(
         )
     src, s_center, s_scale = normalise_points(src_w, "maxabs")
     tgt, t_center, t_scale = normalise_points(tgt_w, "maxabs")
+    phases: dict[str, float] = {}
+    laps = _Lap(device, phases)
+    laps.t = t0
+    laps.lap("setup.inputs")
 
     template = resolve_template(cfg.template).to(device)
     c0 = fit_template(template, src, cfg.margin, anisotropic=cfg.anisotropic_template).to(device)
     faces = c0.faces.to(device)
+    laps.lap("setup.template")
 
     gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
     fork_devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=fork_devices):
         torch.manual_seed(cfg.seed)
         net = CageNetwork(c0.verts, cfg.bottleneck).to(device)
+    laps.lap("setup.network")
 
     groups = [
         {"params": list(net.encoder.parameters()), "lr": cfg.lr, "name": "encoder"},
@@ -517,6 +614,7 @@ def learn_cages(
     base_lrs = [g["lr"] for g in groups]
     use_graph = bool(cfg.cuda_graph) and device.type == "cuda"
     optim = _adam(groups, use_graph, device)
+    laps.lap("setup.optimizer")
     learn_source = cfg.source_cage_lr_factor > 0
     warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
 
@@ -530,9 +628,11 @@ def learn_cages(
     # of its weights and the cages returned are exactly the ones that were optimised.
     enc_src = src[_subset(src.shape[0], cfg.encoder_points, gen, device)]
     enc_tgt = tgt[_subset(tgt.shape[0], cfg.encoder_points, gen, device)]
+    laps.lap("setup.subsets")
     phi_pool = None
     if warmup_steps > 0:
         phi_pool, _ = mean_value_coordinates_chunked(pool, c0.verts, faces, chunk_elements=1 << 19)
+    laps.lap("setup.mvc_pool")
     t_setup = time.perf_counter() - t0
 
     history: list[dict[str, float]] = []
@@ -592,9 +692,11 @@ def learn_cages(
             vals = steppers[frozen]({"bi": batches_s[step], "ti": batches_t[step], "ramp": frac})
             log.add(names[frozen], vals)
         log.flush()
-        for stepper in steppers.values():
+        for frozen, stepper in steppers.items():
             stepper.release()
             stages.append(stepper)
+            for key, sec in stepper.seconds.items():
+                phases[f"{'warmup' if frozen else 'network'}.{key}"] = sec
         with torch.no_grad():
             cage_src, cage_dst = net(enc_src, enc_tgt)
             cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
@@ -605,6 +707,8 @@ def learn_cages(
                 cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph
             )
             stages += [refine_stepper] if refine_stepper is not None else []
+            for key, sec in (refine_stepper.seconds if refine_stepper is not None else {}).items():
+                phases[f"refine.{key}"] = sec
     t_learn = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -634,6 +738,7 @@ def learn_cages(
             "total": time.perf_counter() - t0,
             "refine": t_learn - t_network,
             "per_step": t_network / max(1, cfg.num_steps),
+            **phases,
         },
         cuda_graph=any(st.replayed for st in stages) and not any(st.failed for st in stages),
         source_center=s_center,

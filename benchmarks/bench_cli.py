@@ -1,0 +1,280 @@
+"""Wall clock of the real ``ns-cage-deform`` command in a fresh process, start to exit.
+
+Inputs are made once (not timed): the package's procedural splat of N Gaussians as a 3DGS .ply
+(``--load-ply ... --output-ply ...``) and/or as a stock splatfacto run (``--load-config ...``, the
+new run written), and the procedural target mesh. Each case then runs the console command in a
+fresh process and is broken into:
+
+- ``interpreter_s``: ``python -c pass`` in a fresh process;
+- ``imports_s``: ``import`` of the command's module in a fresh process, less the interpreter;
+- the command's own stage timings (the ``timings`` line it prints; ``write`` / ``write_ply`` is the
+  write);
+- ``other_s``: the rest of the wall clock (argument parsing, imports done inside stages that the
+  stage timer does not see, exit).
+
+``--importtime`` runs each case once more under ``python -X importtime`` and keeps the slowest
+imports (cumulative). ``--extra`` passes more flags to every command (e.g. the paper's settings).
+Writes ``benchmarks/results/cli_<machine>_<device>.json`` (or ``--out``) with the machine, the load
+averages and every command line.
+
+Usage:
+    python benchmarks/bench_cli.py --device cpu --n 200000
+    python benchmarks/bench_cli.py --device cuda --n 200000 1000000 --cases ply config --importtime
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+_TIMINGS = re.compile(r"timings (.*) \(total ([0-9.]+)s\)")
+
+
+def command_prefix() -> list[str]:
+    """The console script beside this interpreter, else the module run by this interpreter."""
+    script = Path(sys.executable).with_name("ns-cage-deform")
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-m", "cagegs_ns.cli.deform"]
+
+
+def child_env(threads: int | None) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["COLUMNS"] = "400"  # one line per message: the timings line is parsed
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    return env
+
+
+def timed(cmd: list[str], env: dict, timeout: float) -> tuple[float, subprocess.CompletedProcess]:
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(
+            f"{shlex.join(cmd)} failed ({res.returncode}):\n{(res.stderr or res.stdout)[-4000:]}"
+        )
+    return wall, res
+
+
+def parse_timings(stdout: str) -> tuple[dict[str, float], float | None]:
+    """The stage seconds of the command's ``timings`` line."""
+    for line in reversed(stdout.splitlines()):
+        match = _TIMINGS.search(line)
+        if match:
+            stages = {}
+            for part in match.group(1).split(", "):
+                name, _, value = part.rpartition(" ")
+                stages[name] = float(value.rstrip("s"))
+            return stages, float(match.group(2))
+    return {}, None
+
+
+def slowest_imports(stderr: str, top: int = 15) -> list[dict]:
+    """The slowest imports of a ``-X importtime`` log that the command itself triggers: top-level
+    ones (imported at start-up or inside a function at run time) and the outside modules that a
+    cagegs_ns module imports, by cumulative seconds."""
+    entries = []
+    for line in stderr.splitlines():
+        if not line.startswith("import time:") or "cumulative" in line:
+            continue
+        parts = line[len("import time:") :].split("|")
+        if len(parts) != 3:
+            continue
+        name = parts[2][1:]  # one space after the bar, then two per level
+        depth = (len(name) - len(name.lstrip(" "))) // 2
+        entries.append((name.strip(), int(parts[1]) / 1e6, depth))
+    rows = []
+    for k, (name, cum, depth) in enumerate(entries):
+        parent = next((e[0] for e in entries[k + 1 :] if e[2] < depth), None)  # children come first
+        ours = name.startswith("cagegs_ns")
+        if depth == 0 or (parent is not None and parent.startswith("cagegs_ns") and not ours):
+            rows.append({"module": name, "cumulative_s": cum, "imported_by": parent})
+    rows.sort(key=lambda r: -r["cumulative_s"])
+    return rows[:top]
+
+
+def load_now() -> list[float] | None:
+    return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+
+
+def prepare(tmp: Path, n: int, cases: list[str], env: dict) -> dict[str, Path]:
+    """Makes the inputs (a .ply and/or a splatfacto run of n Gaussians, the target mesh) in a child
+    process, so that this process imports nothing heavy."""
+    code = f"""
+import sys
+from pathlib import Path
+from cagegs_ns.example import make_procedural_splats, make_procedural_target_mesh
+from cagegs_ns.io.ply import write_gaussian_ply
+tmp, n = Path({str(tmp)!r}), {n}
+if not (tmp / "target.obj").exists():
+    make_procedural_target_mesh().export(tmp / "target.obj")
+if {"ply" in cases} and not (tmp / f"src_{{n}}.ply").exists():
+    write_gaussian_ply(tmp / f"src_{{n}}.ply", make_procedural_splats(n=n, sh_degree=3, seed=0))
+if {"config" in cases}:
+    from cagegs_ns.example import make_example_run
+    cfg = make_example_run(tmp / f"run_{{n}}", n=n, seed=0)
+    (tmp / f"config_{{n}}.txt").write_text(str(cfg))
+"""
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
+    paths = {"target": tmp / "target.obj"}
+    if "ply" in cases:
+        paths["ply"] = tmp / f"src_{n}.ply"
+    if "config" in cases:
+        paths["config"] = Path((tmp / f"config_{n}.txt").read_text())
+    return paths
+
+
+def case_command(
+    case: str, paths: dict[str, Path], tmp: Path, n: int, device: str, extra: list[str]
+) -> list[str]:
+    cmd = [*command_prefix(), "--target", str(paths["target"]), "--device", device]
+    if case == "ply":
+        out = tmp / f"out_{n}.ply"
+        cmd += ["--load-ply", str(paths["ply"]), "--output-ply", str(out)]
+    else:
+        cmd += [
+            "--load-config",
+            str(paths["config"]),
+            "--output-dir",
+            str(tmp / "runs"),
+            "--timestamp",
+            f"bench_{n}",
+        ]
+    return cmd + extra
+
+
+def run_case(cmd: list[str], env: dict, base: dict, timeout: float, importtime: bool) -> dict:
+    out_ply = next((cmd[i + 1] for i, a in enumerate(cmd) if a == "--output-ply"), None)
+    runs_dir = next((cmd[i + 1] for i, a in enumerate(cmd) if a == "--output-dir"), None)
+    _clear(runs_dir, out_ply)
+    load = load_now()
+    wall, res = timed(cmd, env, timeout)
+    stages, stage_total = parse_timings(res.stdout + res.stderr)
+    row = {
+        "command": shlex.join(cmd),
+        "wall_s": wall,
+        "load_average_before": load,
+        "load_average_after": load_now(),
+        "interpreter_s": base["interpreter_s"],
+        "imports_s": base["imports_s"],
+        "stages_s": stages,
+        "stages_total_s": stage_total,
+        "write_s": sum(v for k, v in stages.items() if k.startswith("write")),
+    }
+    row["other_s"] = wall - base["interpreter_s"] - base["imports_s"] - (stage_total or 0.0)
+    if importtime:
+        _clear(runs_dir, out_ply)
+        # the console script is a Python file: run it by this interpreter with -X importtime
+        icmd = [sys.executable, "-X", "importtime"] + (cmd if cmd[0] != sys.executable else cmd[1:])
+        t0 = time.perf_counter()
+        ires = subprocess.run(icmd, env=env, capture_output=True, text=True, timeout=timeout)
+        row["importtime_wall_s"] = time.perf_counter() - t0
+        row["slowest_imports"] = slowest_imports(ires.stderr)
+    return row
+
+
+def _clear(runs_dir: str | None, out_ply: str | None) -> None:
+    """Removes what an earlier run of the same command wrote (the command refuses to overwrite)."""
+    if runs_dir:
+        shutil.rmtree(runs_dir, ignore_errors=True)
+    if out_ply:
+        Path(out_ply).unlink(missing_ok=True)
+
+
+def baselines(env: dict) -> dict:
+    t_int = min(timed([sys.executable, "-c", "pass"], env, 120)[0] for _ in range(3))
+    t_imp = min(timed([sys.executable, "-c", "import cagegs_ns.cli.deform"], env, 300)[0] for _ in range(2))
+    return {"interpreter_s": t_int, "imports_s": t_imp - t_int}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--n", type=int, nargs="+", default=[200_000], help="Gaussians of the source")
+    ap.add_argument("--cases", nargs="+", default=["ply", "config"], choices=["ply", "config"])
+    ap.add_argument(
+        "--threads", type=int, default=None, help="OMP_NUM_THREADS of the command (default: unset)"
+    )
+    ap.add_argument("--extra", default="", help="more flags for every command, as one string")
+    ap.add_argument("--label", default="", help="suffix of the result file name")
+    ap.add_argument("--importtime", action="store_true", help="also profile imports (-X importtime)")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds before a command is stopped")
+    ap.add_argument(
+        "--work-dir", type=Path, default=None, help="where inputs and outputs go (default: a temp dir)"
+    )
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+
+    from _machine import machine_info, machine_slug
+
+    env = child_env(args.threads)
+    tmp = args.work_dir or Path(tempfile.mkdtemp(prefix="cagegs_bench_cli_"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    extra = shlex.split(args.extra)
+    base = baselines(env)
+    print(
+        f"interpreter {base['interpreter_s']:.2f}s, imports of the command {base['imports_s']:.2f}s",
+        flush=True,
+    )
+    rows = []
+    for n in args.n:
+        t0 = time.perf_counter()
+        paths = prepare(tmp, n, args.cases, env)
+        print(f"inputs for N={n:,} made in {time.perf_counter() - t0:.1f}s (not timed)", flush=True)
+        for case in args.cases:
+            cmd = case_command(case, paths, tmp, n, args.device, extra)
+            row = {
+                "case": case,
+                "num_gaussians": n,
+                **run_case(cmd, env, base, args.timeout, args.importtime),
+            }
+            rows.append(row)
+            stages = " ".join(f"{k} {v:.2f}" for k, v in row["stages_s"].items())
+            print(
+                f"{case:6s} N={n:>9,} wall {row['wall_s']:7.2f}s = interpreter {row['interpreter_s']:.2f} + "
+                f"imports {row['imports_s']:.2f} + stages {row['stages_total_s'] or 0:.2f} "
+                f"[{stages}] + other {row['other_s']:.2f}  load {row['load_average_before']}",
+                flush=True,
+            )
+            for imp in row.get("slowest_imports", [])[:8]:
+                by = f" (by {imp['imported_by']})" if imp["imported_by"] else ""
+                print(f"         import {imp['module']:40s} {imp['cumulative_s']:6.2f}s{by}", flush=True)
+    info = machine_info(args.device)
+    label = f"_{args.label}" if args.label else ""
+    out = args.out or REPO / "benchmarks" / "results" / f"cli_{machine_slug('cpu')}_{args.device}{label}.json"
+    if args.device == "cuda" and args.out is None and info.get("gpu"):
+        out = (
+            REPO
+            / "benchmarks"
+            / "results"
+            / f"cli_{re.sub(r'[^a-z0-9]+', '-', info['gpu'].lower())}{label}.json"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "machine": info,
+        "device": args.device,
+        "command": shlex.join([sys.executable, *sys.argv]),
+        "omp_num_threads": args.threads,
+        "baselines": base,
+        "rows": rows,
+    }
+    out.write_text(json.dumps(payload, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
