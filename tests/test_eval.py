@@ -448,3 +448,80 @@ def test_ns_cage_eval_command_line_errors(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "--load-config not found" in proc.stderr
+
+
+# ---------------------------------------------------------------------- the run's recorded frame
+
+
+@pytest.fixture(scope="module")
+def auto_yaw_run(example_run, tmp_path_factory):
+    """A run deformed onto the example's target chair stored z-up and turned by 90° about its up axis,
+    written with --target-up z --target-yaw auto (which has to pick 270°)."""
+    import tyro
+
+    from cagegs_ns.cli._common import run_cli
+    from cagegs_ns.cli.deform import DeformCommand
+    from cagegs_ns.example import make_procedural_target_mesh
+    from cagegs_ns.targets import UP_ROTATIONS, yaw_rotation
+
+    folder = tmp_path_factory.mktemp("auto_yaw")
+    mesh = make_procedural_target_mesh()
+    m = np.eye(4)
+    m[:3, :3] = UP_ROTATIONS["z"].T @ yaw_rotation(90.0)  # y-up chair turned by 90°, stored z-up
+    mesh.apply_transform(m)
+    target = folder / "turned_zup.obj"
+    mesh.export(target)
+    args = [
+        "--load-config", str(example_run), "--target", str(target), "--target-up", "z", "--target-yaw", "auto",
+        "--num-samples", "2000", "--learn.num-steps", "8", "--learn.refine-steps", "0", "--output-dir",
+        str(folder / "out"), "--timestamp", "t", "--no-report-png",
+    ]  # fmt: skip
+    assert run_cli(tyro.cli(DeformCommand, args=args).main, verbose=True) == 0
+    config = next((folder / "out").rglob("config.yml"))
+    report = json.loads((config.parent / "deform_report.json").read_text())
+    assert report["target"]["yaw_search"]["chosen_deg"] == 270.0
+    return config, target
+
+
+def _eval(config, target, tmp_path, *flags) -> dict:
+    import tyro
+
+    from cagegs_ns.cli.evaluate import EvalCommand
+
+    out = tmp_path / f"eval{len(list(tmp_path.glob('eval*.json')))}.json"
+    args = [
+        "--load-config",
+        str(config),
+        "--target",
+        str(target),
+        "--num-samples",
+        "3000",
+        "--output-json",
+        str(out),
+    ]
+    cmd = tyro.cli(EvalCommand, args=[*args, "--no-statistics", *flags])
+    assert cmd.main() == 0
+    return json.loads(out.read_text())["chamfer"]
+
+
+def test_ns_cage_eval_uses_the_frame_the_run_recorded(auto_yaw_run, tmp_path, capsys):
+    config, target = auto_yaw_run
+    recorded = _eval(config, target, tmp_path)
+    err = capsys.readouterr().err
+    assert "as the run recorded in deform_report.json" in err and "--target-yaw 270 (picked by auto)" in err
+    assert recorded["frame"]["target_up"] == "z" and recorded["frame"]["target_yaw"] == 270.0
+    explicit = _eval(config, target, tmp_path, "--target-up", "z", "--target-yaw", "270")
+    assert recorded["deformed"] == pytest.approx(explicit["deformed"], rel=1e-6)
+    searched = _eval(config, target, tmp_path, "--target-yaw", "auto")
+    assert "target yaw auto → 270°" in capsys.readouterr().err
+    assert searched["deformed"] == pytest.approx(explicit["deformed"], rel=1e-6)
+    # the plain defaults (y up, no yaw) compare with a lying, turned chair: far worse
+    plain = _eval(config, target, tmp_path, "--no-run-frame")
+    assert plain["frame"]["origin"]["target_yaw"] == "default"
+    assert plain["deformed"] > 3 * explicit["deformed"]
+    # a flag overrides the record
+    turned = _eval(config, target, tmp_path, "--target-yaw", "0")
+    assert turned["frame"]["origin"] == {
+        "run_up": "run", "target_up": "run", "target_transform": "run", "target_yaw": "flag"
+    }  # fmt: skip
+    assert turned["deformed"] > 2 * explicit["deformed"]

@@ -1,6 +1,10 @@
 """``ns-cage-eval``: numbers for a deformed run — Chamfer to the target, per-Gaussian statistics,
 render metrics against reference images (CUDA), and the paper's DINO directional similarity.
 
+The target is brought into the frame the run recorded in its deform_report.json (ns-cage-deform's
+--target-up, --target-yaw, including the yaw --target-yaw auto picked, --target-transform and
+--source-up), and the command says which frame it used; each flag given overrides its part.
+
 Examples:
     ns-cage-eval --load-config outputs/chair/cagegs/2025-01-01_000000/config.yml --target chair9.obj
     ns-cage-eval --load-config RUN/config.yml --target plane.obj --target-up z --target-yaw 90 \\
@@ -15,9 +19,9 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional, Tuple
+from typing import Any, Literal, Optional, Tuple, Union
 
 import tyro
 
@@ -33,15 +37,22 @@ class EvalCommand:
     target: Optional[Path] = None
     """Target shape for the Chamfer distance: mesh, point cloud (.ply .npy .xyz), 3DGS .ply or config.yml."""
     target_type: Literal["auto", "mesh", "points", "gaussians", "config"] = "auto"
-    """How to read --target; auto detects from the file."""
-    target_up: Literal["x", "y", "z", "-x", "-y", "-z"] = "y"
-    """Up axis of the target; z-up files are rotated by (x, y, z) -> (x, z, -y) as in pairs.json."""
-    target_yaw: float = 0.0
-    """Rotation of the target about +y in degrees, after --target-up."""
+    """How to read --target; auto detects from the file's content."""
+    target_up: Optional[Literal["x", "y", "z", "-x", "-y", "-z"]] = None
+    """Up axis of the target; it is rotated to the run's frame. Default: what the run recorded in its
+    deform_report.json (ns-cage-deform's --target-up), else y."""
+    target_yaw: Union[float, Literal["auto"], None] = None
+    """Rotation of the target about its up axis in degrees, after --target-up; auto tries 0/90/180/270
+    against the source (--source-config) or else the run. Default: what the run recorded, including
+    the yaw that ns-cage-deform's --target-yaw auto picked, else 0."""
     target_transform: Optional[Tuple[float, ...]] = None
-    """Row-major 4x4 matrix (16 numbers) applied to the target after up/yaw."""
-    run_up: Literal["x", "y", "z", "-x", "-y", "-z"] = "y"
-    """Up axis of the evaluated run's world frame (and of --source-config's)."""
+    """Row-major 4x4 matrix (16 numbers) applied to the target after up/yaw. Default: the run's."""
+    run_up: Optional[Literal["x", "y", "z", "-x", "-y", "-z"]] = None
+    """Up axis of the evaluated run's world frame (and of --source-config's). Default: the run's
+    recorded --source-up, else y."""
+    run_frame: bool = True
+    """Take the target frame the run recorded in deform_report.json for every flag above not given;
+    --no-run-frame uses the plain defaults instead."""
     source_config: Optional[Path] = None
     """The source run: adds its Chamfer to the target (the no-deformation baseline) and its scales when the
     run has no cage buffers."""
@@ -104,6 +115,148 @@ def _warn(msg: str) -> None:
     CONSOLE.print(f"[yellow]warning:[/yellow] {msg}", highlight=False, soft_wrap=True)
 
 
+def _note(msg: str) -> None:
+    from cagegs_ns.cli._common import CONSOLE
+
+    CONSOLE.print(msg, highlight=False, soft_wrap=True, markup=False)
+
+
+@dataclass
+class TargetFrame:
+    """How the target is brought into the evaluated run's frame, as ns-cage-deform brought it.
+
+    The target file is turned from ``target_up`` to +y, by ``yaw`` about +y and by ``transform``
+    (`cagegs_ns.targets.load_target`); then from +y to the run's up axis ``run_up`` (only when
+    ``target_up`` is set: without it the file is taken to be in the run's frame already); then, for
+    a yaw that ``--target-yaw auto`` picked, by ``auto_yaw`` about ``run_up`` through its bounding-box
+    centre. The protocol then turns run and target from ``run_up`` to +y together.
+    """
+
+    target_up: Optional[str]
+    """The target file's up axis (None: already in the run's frame)."""
+    yaw: float
+    """Yaw about +y applied while loading, degrees."""
+    transform: Optional[Tuple[float, ...]]
+    """Row-major 4x4 matrix applied while loading."""
+    run_up: str
+    """Up axis of the run's world frame."""
+    auto_yaw: Optional[float] = None
+    """Yaw picked by a search (recorded in the run or searched here), degrees."""
+    search: bool = False
+    """Search the yaw here (``--target-yaw auto``)."""
+    origin: dict[str, str] = field(default_factory=dict)
+    """Where each setting came from: ``flag``, ``run`` (deform_report.json) or ``default``."""
+
+    def describe(self) -> str:
+        """The frame as ns-cage-eval flags."""
+        parts = []
+        if self.target_up is not None:
+            parts.append(f"--target-up {self.target_up}")
+        yaw = self.auto_yaw if self.auto_yaw is not None else self.yaw
+        picked = " (picked by auto)" if self.auto_yaw is not None else ""
+        parts.append(f"--target-yaw {yaw:g}{picked}")
+        if self.transform is not None:
+            parts.append("--target-transform " + " ".join(f"{v:g}" for v in self.transform))
+        parts.append(f"--run-up {self.run_up}")
+        return " ".join(parts)
+
+    def describe_origin(self) -> str:
+        used = set(self.origin.values())
+        if "run" in used:
+            return "as the run recorded in deform_report.json; flags override"
+        return "from the flags" if used == {"flag"} else "defaults; the run recorded none"
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "target_up": self.target_up,
+            "target_yaw": self.auto_yaw if self.auto_yaw is not None else self.yaw,
+            "yaw_picked_by_auto": self.auto_yaw is not None,
+            "target_transform": None if self.transform is None else list(self.transform),
+            "run_up": self.run_up,
+            "origin": dict(self.origin),
+        }
+
+
+def resolve_target_frame(cmd: EvalCommand, report: Optional[dict[str, Any]]) -> TargetFrame:
+    """The target frame: each flag given, else what the run's deform_report.json recorded (ns-cage-deform's
+    --target-up, --target-yaw and the yaw auto picked, --target-transform, --source-up), else the
+    default."""
+    rec: dict[str, Any] = {}
+    chosen = None
+    if cmd.run_frame and report is not None:
+        rec = report.get("settings") or {}
+        chosen = ((report.get("target") or {}).get("yaw_search") or {}).get("chosen_deg")
+    origin: dict[str, str] = {}
+
+    def pick(name: str, flag: Any, key: str, default: Any) -> Any:
+        if flag is not None:
+            origin[name] = "flag"
+            return flag
+        if key in rec:
+            origin[name] = "run"
+            return rec[key]
+        origin[name] = "default"
+        return default
+
+    run_up = pick("run_up", cmd.run_up, "source_up", "y") or "y"
+    target_up = pick("target_up", cmd.target_up, "target_up", "y")
+    transform = pick("target_transform", cmd.target_transform, "target_transform", None)
+    yaw_value = pick("target_yaw", cmd.target_yaw, "target_yaw", 0.0)
+    frame = TargetFrame(
+        target_up=target_up,
+        yaw=0.0,
+        transform=None if transform is None else tuple(float(v) for v in transform),
+        run_up=str(run_up),
+        origin=origin,
+    )
+    if yaw_value == "auto":
+        if origin["target_yaw"] == "run" and chosen is not None:
+            frame.auto_yaw = float(chosen)
+        else:
+            frame.search = True
+    else:
+        frame.yaw = float(yaw_value)
+    return frame
+
+
+def target_in_run_frame(cmd: EvalCommand, frame: TargetFrame, reference: Any) -> tuple[Any, str]:
+    """The target's protocol samples in the run's frame (see `TargetFrame`), and the kind of file read.
+
+    Args:
+        cmd: the command (target, type, sample count, seed, opacity threshold).
+        frame: the frame; with ``frame.search`` the yaw is searched here and stored in ``frame``.
+        reference: [P, 3] points in the run's frame that an auto yaw is matched against.
+    """
+    import torch
+
+    from cagegs_ns.eval import metrics as M
+    from cagegs_ns.targets import rotate_target_about_up, search_yaw, up_rotation
+
+    assert cmd.target is not None
+    target = M.load_target_samples(
+        cmd.target,
+        cmd.target_type,
+        cmd.num_samples,
+        cmd.seed + 1,
+        cmd.opacity_threshold,
+        up=frame.target_up,
+        yaw_deg=frame.yaw,
+        transform=None
+        if frame.transform is None
+        else torch.tensor(frame.transform, dtype=torch.float64).reshape(4, 4),
+    )
+    if frame.target_up is not None and frame.run_up not in ("y", "+y"):
+        rot = torch.as_tensor(up_rotation(frame.run_up), dtype=target.points.dtype)
+        target.points = target.points @ rot  # +y -> the run's up axis
+    if frame.search:
+        frame.auto_yaw, scores = search_yaw(reference, target.points, up=frame.run_up, seed=cmd.seed)
+        listing = ", ".join(f"{k:g}°: {v:.5f}" for k, v in scores.items())
+        _note(f"target yaw auto → {frame.auto_yaw:g}° (Chamfer by yaw: {listing})")
+    if frame.auto_yaw is not None:
+        target = rotate_target_about_up(target, frame.auto_yaw, up=frame.run_up)
+    return target.points, target.kind
+
+
 def _check(cmd: EvalCommand) -> None:
     from cagegs_ns.io.checkpoint import find_latest_checkpoint
 
@@ -125,8 +278,8 @@ def _check(cmd: EvalCommand) -> None:
         raise ValueError(
             f"--target-transform needs 16 numbers (row-major 4x4), got {len(cmd.target_transform)}"
         )
-    if not math.isfinite(cmd.target_yaw):
-        raise ValueError(f"--target-yaw must be finite, got {cmd.target_yaw}")
+    if cmd.target_yaw not in (None, "auto") and not math.isfinite(cmd.target_yaw):
+        raise ValueError(f"--target-yaw must be a finite number of degrees or auto, got {cmd.target_yaw}")
     if cmd.dino_images is not None:
         for p in cmd.dino_images:
             if not Path(p).exists():
@@ -159,26 +312,29 @@ def evaluate(cmd: EvalCommand) -> dict[str, Any]:
     if cmd.source_config is not None:
         _, src_splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(cmd.source_config))
 
+    frame = resolve_target_frame(cmd, report)
     if cmd.target is not None:
-        tgt, kind = M.load_protocol_points(
-            cmd.target, cmd.target_type, cmd.num_samples, cmd.seed + 1, cmd.opacity_threshold
-        )
-        tgt = M.to_protocol_frame(tgt, cmd.target_up, cmd.target_yaw, cmd.target_transform)
         pts = M.sample_gaussian_means(
             splats.means, splats.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
         )
-        pts = M.to_protocol_frame(pts, cmd.run_up)
-        cham: dict[str, Any] = {
-            "target": str(cmd.target),
-            "target_kind": kind,
-            "points": [int(pts.shape[0]), int(tgt.shape[0])],
-            "deformed": M.protocol_chamfer(pts, tgt),
-        }
+        sp = None
         if src_splats is not None:
             sp = M.sample_gaussian_means(
                 src_splats.means, src_splats.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
             )
-            cham["source"] = M.protocol_chamfer(M.to_protocol_frame(sp, cmd.run_up), tgt)
+        tgt, kind = target_in_run_frame(cmd, frame, pts if sp is None else sp)
+        _note(f"target frame ({frame.describe_origin()}): {frame.describe()}")
+        tgt = M.to_protocol_frame(tgt, frame.run_up)
+        pts = M.to_protocol_frame(pts, frame.run_up)
+        cham: dict[str, Any] = {
+            "target": str(cmd.target),
+            "target_kind": kind,
+            "frame": frame.as_json(),
+            "points": [int(pts.shape[0]), int(tgt.shape[0])],
+            "deformed": M.protocol_chamfer(pts, tgt),
+        }
+        if sp is not None:
+            cham["source"] = M.protocol_chamfer(M.to_protocol_frame(sp, frame.run_up), tgt)
             cham["reduction"] = 1.0 - cham["deformed"] / cham["source"] if cham["source"] > 0 else None
         results["chamfer"] = cham
 

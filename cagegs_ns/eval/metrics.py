@@ -154,37 +154,56 @@ def sample_gaussian_means(
     return torch.from_numpy(np.ascontiguousarray(pts))
 
 
-def _read_points_file(path: Path) -> np.ndarray:
-    if path.suffix.lower() == ".ply":
-        from plyfile import PlyData
+def load_target_samples(
+    path: str | os.PathLike,
+    kind: str = "auto",
+    num: int = PROTOCOL_SAMPLES,
+    seed: int = TARGET_SEED,
+    threshold: float = PROTOCOL_OPACITY,
+    up: str | None = None,
+    yaw_deg: float = 0.0,
+    transform: Any = None,
+) -> targets.TargetShape:
+    """A shape file's samples as the protocol draws them, read by the one target loader
+    (:func:`cagegs_ns.targets.load_target`: the kind is found from the content).
 
-        v = PlyData.read(str(path))["vertex"]
-        arr = np.stack([np.asarray(v[c], dtype=np.float64) for c in ("x", "y", "z")], 1)
-    elif path.suffix.lower() == ".npy":
-        arr = np.load(path)
-    else:
-        arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    arr = np.asarray(arr, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] < 3:
-        raise ValueError(f"{path}: a point file must hold rows of at least 3 numbers, got shape {arr.shape}")
-    return arr[:, :3]
+    Meshes: ``trimesh.sample.sample_surface(mesh, num, seed)``; point clouds: a random subset with
+    ``default_rng(seed)``; 3DGS and splatfacto runs: the means with sigmoid(opacity) > threshold,
+    subsampled the same way.
 
+    Args:
+        path: a mesh (.obj .ply .stl .off .glb ...), point cloud (.ply without faces, .npy, .xyz,
+            .txt), 3DGS .ply, or a splatfacto run's config.yml.
+        kind: ``auto`` or one of ``mesh points gaussians config``.
+        num: number of points P.
+        seed: sampling seed (the protocol uses 1 for targets, 0 for sources).
+        threshold: opacity threshold for Gaussians.
+        up: the file's up axis, turned to +y (None: no turn).
+        yaw_deg: then a rotation about +y in degrees.
+        transform: then a 4x4 affine matrix.
 
-def detect_kind(path: str | os.PathLike) -> str:
-    """``mesh``, ``points``, ``gaussians`` or ``config`` for a shape file, from its suffix and header."""
-    from cagegs_ns.io.ply import is_gaussian_ply, ply_kind
-
+    Returns:
+        The samples (float64), with ``kind`` ``mesh``, ``points``, ``gaussians`` or ``config``.
+    """
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix in (".yml", ".yaml"):
-        return "config"
-    if suffix in (".npy", ".xyz", ".txt"):
-        return "points"
-    if suffix == ".ply":
-        if is_gaussian_ply(path):
-            return "gaussians"
-        return "mesh" if ply_kind(path) == "mesh" else "points"
-    return "mesh"
+    if not path.exists():
+        raise FileNotFoundError(f"shape file {path} does not exist")
+    kinds = ("mesh", "points", "gaussians", "config")
+    if kind != "auto" and kind not in kinds:
+        raise ValueError(f"kind must be 'auto' or one of {kinds}, got {kind!r}")
+    shape = targets.load_target(
+        path,
+        target_type="gaussians" if kind == "config" else kind,  # type: ignore[arg-type]
+        num_samples=num,
+        up=up,
+        yaw_deg=yaw_deg,
+        transform=transform,
+        seed=seed,
+        min_opacity=threshold,
+    )
+    if shape.kind == "gaussians" and targets.detect_target(path)[1] == "splatfacto":
+        shape.kind = "config"
+    return shape
 
 
 def load_protocol_points(
@@ -196,54 +215,13 @@ def load_protocol_points(
 ) -> tuple[Tensor, str]:
     """Points of a shape file, sampled as the protocol does (no frame change, no normalisation).
 
-    Args:
-        path: a mesh (.obj .ply .stl .off .glb ...), point cloud (.ply without faces, .npy, .xyz,
-            .txt), 3DGS .ply, or a splatfacto run's config.yml.
-        kind: ``auto`` or one of ``mesh points gaussians config``.
-        num: number of points P (point clouds with more points are subsampled with ``seed``).
-        seed: sampling seed (the protocol uses 1 for targets, 0 for sources).
-        threshold: opacity threshold for Gaussians.
+    See :func:`load_target_samples`.
 
     Returns:
         (points [P, 3] float64, the kind used).
     """
-    import trimesh
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"shape file {path} does not exist")
-    kinds = ("mesh", "points", "gaussians", "config")
-    if kind == "auto":
-        kind = detect_kind(path)
-    elif kind not in kinds:
-        raise ValueError(f"kind must be 'auto' or one of {kinds}, got {kind!r}")
-    if kind == "config":
-        from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
-
-        _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(path))
-        return sample_gaussian_means(splats.means, splats.opacities, num, seed, threshold), kind
-    if kind == "gaussians":
-        from cagegs_ns.io.ply import read_gaussian_ply
-
-        splats = read_gaussian_ply(path)
-        return sample_gaussian_means(splats.means, splats.opacities, num, seed, threshold), kind
-    if kind == "points":
-        arr = _read_points_file(path)
-    else:
-        try:
-            mesh = trimesh.load(str(path), force="mesh")
-        except Exception as e:  # trimesh raises many types for unreadable files
-            raise ValueError(f"{path}: cannot read a mesh or point cloud ({e})") from e
-        if kind == "mesh" and len(getattr(mesh, "faces", ())) > 0:
-            return sample_mesh_surface(mesh, num, seed), kind
-        kind = "points"
-        arr = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    arr = arr[np.isfinite(arr).all(1)]
-    if len(arr) == 0:
-        raise ValueError(f"{path}: no finite points")
-    if len(arr) > num:
-        arr = arr[np.random.default_rng(seed).choice(len(arr), size=num, replace=False)]
-    return torch.from_numpy(np.ascontiguousarray(arr)), kind
+    shape = load_target_samples(path, kind, num, seed, threshold)
+    return shape.points, shape.kind
 
 
 def protocol_chamfer(a: Tensor, b: Tensor, chunk_elements: int | None = None) -> float:
