@@ -243,3 +243,32 @@ def test_example_help_matches_its_defaults():
         assert m.group(2) == str(value), (flag, m.group(2), value)
         numbers = {int(n.replace(",", "")) for n in re.findall(r"\b\d[\d,]*\b", m.group(1))}
         assert not numbers - {value} - set(range(10)), f"{flag}: help text names other numbers {numbers}"
+
+
+def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, capsys):
+    """Evaluating the example's deformed run against its target scores the selected chair, not the
+    floor, wall and crate around it (the box the run recorded), in the frame the run recorded."""
+    import tyro
+
+    from cagegs_ns.cli.evaluate import EvalCommand
+
+    exp = example_cli["out"] / "example"
+    [src] = sorted((exp / "splatfacto").iterdir())
+    [dfm] = sorted((exp / "cagegs").iterdir())
+    base = [
+        "--load-config", str(dfm / "config.yml"), "--target", str(exp / "target.obj"), "--source-config",
+        str(src / "config.yml"), "--num-samples", "2000", "--no-statistics",
+    ]  # fmt: skip
+    assert tyro.cli(EvalCommand, args=[*base, "--output-json", str(tmp_path / "a.json")]).main() == 0
+    assert "scoring" in capsys.readouterr().err
+    chair = json.loads((tmp_path / "a.json").read_text())["chamfer"]
+    scene = make_procedural_scene(n=N_SMALL, seed=0)
+    crop = json.loads((dfm / "deform_report.json").read_text())["settings"]["crop_box"]
+    x = scene.splats.means.double().numpy()
+    in_box = ((x >= np.array(crop[:3])) & (x <= np.array(crop[3:]))).all(1)
+    assert chair["selection"]["count"] == int(in_box.sum()) and not in_box[~scene.object_mask].any()
+    assert chair["reduction"] > 0
+    argv = [*base, "--selection", "all", "--output-json", str(tmp_path / "b.json")]
+    assert tyro.cli(EvalCommand, args=argv).main() == 0
+    everything = json.loads((tmp_path / "b.json").read_text())["chamfer"]
+    assert everything["selection"] is None and everything["source"] > 3 * chair["source"]

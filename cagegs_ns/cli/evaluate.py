@@ -53,6 +53,10 @@ class EvalCommand:
     run_frame: bool = True
     """Take the target frame the run recorded in deform_report.json for every flag above not given;
     --no-run-frame uses the plain defaults instead."""
+    selection: Literal["run", "all"] = "run"
+    """Gaussians the Chamfer distance scores. run: those whose source centres lie in the box the run
+    was deformed with (ns-cage-deform's --crop-box or --obb-*, from deform_report.json), the object of
+    a scene; all Gaussians when the run recorded no box. all: every Gaussian."""
     source_config: Optional[Path] = None
     """The source run: adds its Chamfer to the target (the no-deformation baseline) and its scales when the
     run has no cage buffers."""
@@ -219,6 +223,71 @@ def resolve_target_frame(cmd: EvalCommand, report: Optional[dict[str, Any]]) -> 
     return frame
 
 
+def recorded_box(report: Optional[dict[str, Any]]) -> Optional[tuple[str, Any]]:
+    """The selection box a run was deformed with, from its deform_report.json: ("obb", (center,
+    rotation, scale)) for --obb-*, ("crop_box", (min xyz, max xyz)) for --crop-box, or None."""
+    settings = (report or {}).get("settings") or {}
+    obb = [settings.get(k) for k in ("obb_center", "obb_rotation", "obb_scale")]
+    if all(v is not None for v in obb):
+        return "obb", tuple(tuple(float(x) for x in v) for v in obb)
+    crop = settings.get("crop_box")
+    if crop is not None and len(crop) == 6:
+        return "crop_box", (tuple(float(x) for x in crop[:3]), tuple(float(x) for x in crop[3:]))
+    return None
+
+
+def _in_box(kind: str, box: Any, points: Any) -> Any:
+    import torch
+
+    from cagegs_ns.example import OrientedBoxParams
+
+    x = points.detach().cpu().double()
+    if kind == "obb":
+        return torch.from_numpy(OrientedBoxParams(*box).within(x.numpy()))
+    lo, hi = (torch.tensor(v, dtype=torch.float64) for v in box)
+    return ((x >= lo) & (x <= hi)).all(1)
+
+
+def select_scored(
+    cmd: EvalCommand, report: Optional[dict[str, Any]], state: dict[str, Any], splats: Any, src_splats: Any
+) -> tuple[Any, Any, Optional[dict[str, Any]]]:
+    """The Gaussians of the run (and of the source) that the Chamfer distance scores (--selection).
+
+    A Gaussian is selected when its source centre lies in the run's recorded box: the run's
+    ``cage_source_means`` buffer, else the --source-config run's centres (same count), else its own
+    centre. Returns (run Gaussians, source Gaussians or None, a JSON description or None for all).
+    """
+    box = recorded_box(report) if cmd.selection == "run" else None
+    if box is None:
+        return splats, src_splats, None
+    kind, params = box
+    n = splats.num
+    centres, whose = None, "the run's own centres (it holds no source centres; give --source-config)"
+    for key in ("_model.cage_source_means", "module._model.cage_source_means"):
+        t = state.get(key)
+        if t is not None and tuple(t.shape) == (n, 3):
+            centres, whose = t, "their source centres"
+            break
+    if centres is None and src_splats is not None and src_splats.num == n:
+        centres, whose = src_splats.means, "their centres in --source-config"
+    if centres is None:
+        centres = splats.means
+    mask = _in_box(kind, params, centres)
+    count = int(mask.sum())
+    if count == 0:
+        raise ValueError(f"no Gaussian of the run lies in its recorded {kind} box; use --selection all")
+    flag = "--crop-box" if kind == "crop_box" else "--obb-center/--obb-rotation/--obb-scale"
+    src = None
+    if src_splats is not None:
+        src = (
+            src_splats.index(mask)
+            if src_splats.num == n
+            else src_splats.index(_in_box(kind, params, src_splats.means))
+        )
+    description = f"in the run's {flag} box, by {whose} (--selection all scores every Gaussian)"
+    return splats.index(mask), src, {"box": kind, "count": count, "description": description}
+
+
 def target_in_run_frame(cmd: EvalCommand, frame: TargetFrame, reference: Any) -> tuple[Any, str]:
     """The target's protocol samples in the run's frame (see `TargetFrame`), and the kind of file read.
 
@@ -314,13 +383,16 @@ def evaluate(cmd: EvalCommand) -> dict[str, Any]:
 
     frame = resolve_target_frame(cmd, report)
     if cmd.target is not None:
+        scored, scored_src, selection = select_scored(cmd, report, ckpt["pipeline"], splats, src_splats)
+        if selection is not None:
+            _note(f"scoring {selection['count']:,} of {splats.num:,} Gaussians: {selection['description']}")
         pts = M.sample_gaussian_means(
-            splats.means, splats.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
+            scored.means, scored.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
         )
         sp = None
-        if src_splats is not None:
+        if scored_src is not None:
             sp = M.sample_gaussian_means(
-                src_splats.means, src_splats.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
+                scored_src.means, scored_src.opacities, cmd.num_samples, cmd.seed, cmd.opacity_threshold
             )
         tgt, kind = target_in_run_frame(cmd, frame, pts if sp is None else sp)
         _note(f"target frame ({frame.describe_origin()}): {frame.describe()}")
@@ -330,6 +402,7 @@ def evaluate(cmd: EvalCommand) -> dict[str, Any]:
             "target": str(cmd.target),
             "target_kind": kind,
             "frame": frame.as_json(),
+            "selection": selection,
             "points": [int(pts.shape[0]), int(tgt.shape[0])],
             "deformed": M.protocol_chamfer(pts, tgt),
         }
