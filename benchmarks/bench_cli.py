@@ -47,6 +47,9 @@ def command_prefix() -> list[str]:
     script = Path(sys.executable).with_name("ns-cage-deform")
     if script.exists():
         return [str(script)]
+    found = shutil.which("ns-cage-deform")
+    if found:
+        return [found]
     return [sys.executable, "-m", "cagegs_ns.cli.deform"]
 
 
@@ -125,8 +128,11 @@ if not (tmp / "target.obj").exists():
 if {"ply" in cases} and not (tmp / f"src_{{n}}.ply").exists():
     write_gaussian_ply(tmp / f"src_{{n}}.ply", make_procedural_splats(n=n, sh_degree=3, seed=0))
 if {"config" in cases}:
-    from cagegs_ns.example import make_example_run
-    cfg = make_example_run(tmp / f"run_{{n}}", n=n, seed=0)
+    try:
+        from cagegs_ns.ns.example_run import make_example_run
+    except ImportError:
+        from cagegs_ns.example import make_example_run
+    cfg = make_example_run(tmp / f"run_{{n}}", n=n, seed=0, timestamp="2000-01-01_000000")
     (tmp / f"config_{{n}}.txt").write_text(str(cfg))
 """
     subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
