@@ -272,3 +272,14 @@ def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, cap
     assert tyro.cli(EvalCommand, args=argv).main() == 0
     everything = json.loads((tmp_path / "b.json").read_text())["chamfer"]
     assert everything["selection"] is None and everything["source"] > 3 * chair["source"]
+
+
+def test_offline_alexnet_stub_needs_a_private_folder(tmp_path, monkeypatch):
+    from cagegs_ns.offline_weights import ensure_offline_alexnet
+
+    with pytest.raises(ValueError, match="explicit private TORCH_HOME"):
+        ensure_offline_alexnet("")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with pytest.raises(ValueError, match="refusing to write an AlexNet stub"):
+        ensure_offline_alexnet(tmp_path / ".cache" / "torch")
+    assert not (tmp_path / ".cache").exists()
