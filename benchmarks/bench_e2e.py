@@ -54,8 +54,7 @@ def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dic
         "cold_total_s": results[0][0],
         "stages_s": outcome.timings,
         "cold_stages_s": results[0][1].timings,
-        "deformation_stages_s": outcome.timings.get("mvc_jacobian", 0.0)
-        + outcome.timings.get("covariance_sh", 0.0),
+        "deformation_stages_s": outcome.report["deformation"]["timings"]["total"],
         "peak_gpu_memory_gib": None if peak is None else peak / 2**30,
         "chamfer_before": outcome.report.get("learning", {}).get("chamfer_before"),
         "chamfer_after": outcome.report.get("learning", {}).get("chamfer_after"),
@@ -69,10 +68,24 @@ def run_case(label: str, cmd_kwargs: dict, device: str, repeats: int = 2) -> dic
     return row
 
 
+def _flags(kwargs: dict) -> list[str]:
+    """``ns-cage-deform`` flags of keyword settings (``load_config=p`` -> ``--load-config p``)."""
+    out: list[str] = []
+    for key, value in kwargs.items():
+        if value is None:
+            continue
+        if value is False or value is True:
+            group, _, name = key.rpartition(".")
+            flag = ("" if value else "no-") + name.replace("_", "-")
+            out.append(f"--{group}.{flag}" if group else f"--{flag}")
+        else:
+            out += [f"--{key.replace('_', '-')}", str(value)]
+    return out
+
+
 def _repeat(cmd_kwargs: dict, device: str, repeats: int) -> list:
-    from cagegs_ns.cage.learn import CageLearnConfig
-    from cagegs_ns.cli.deform import DeformCommand
-    from cagegs_ns.pipeline import deform
+    from cagegs_ns.cli.deform import parse_command
+    from cagegs_ns.job import run
 
     results = []
     for r in range(repeats):
@@ -81,17 +94,17 @@ def _repeat(cmd_kwargs: dict, device: str, repeats: int) -> list:
             kwargs["jacobian"] = "exact"
         if kwargs.get("jacobian") == "exact_eager_learn":
             kwargs["jacobian"] = "exact"
-            kwargs["learn"] = CageLearnConfig(cuda_graph=False)
+            kwargs["learn.cuda_graph"] = False
         if "timestamp" in kwargs:
             kwargs["timestamp"] = f"{kwargs['timestamp']}_{r}"
         if "output_ply" in kwargs:
             kwargs["output_ply"] = Path(str(kwargs["output_ply"]).replace(".ply", f"_{r}.ply"))
-        cmd = DeformCommand(device=device, report_png=False, **kwargs)
+        job = parse_command(_flags({**kwargs, "device": device, "report_png": False})).to_job()
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        outcome = deform(cmd)
+        outcome = run(job)
         if device == "cuda":
             torch.cuda.synchronize()
         total = time.perf_counter() - t0

@@ -71,7 +71,7 @@ def main() -> None:
     tgt = load_target(DATA / TARGET, num_samples=30000, seed=7, yaw_deg=TARGET_YAW).points.to(device)
     times["load_target"] = time.perf_counter() - t
 
-    cfg = CageLearnConfig(device=args.device)
+    cfg = CageLearnConfig()
     _sync(device)
     t = time.perf_counter()
     learned = learn_cages(src, tgt, cfg, progress=False)

@@ -60,7 +60,7 @@ def main() -> None:
     load_start = load_average()
     device = torch.device(args.device)
     machine = args.machine or machine_slug(device)
-    cfg = CageLearnConfig(device=args.device)
+    cfg = CageLearnConfig()
     if args.steps is not None:
         cfg.num_steps = args.steps
     for item in args.set:

@@ -117,3 +117,97 @@ class Cage:
     def to(self, *args, **kwargs) -> Cage:
         verts = self.verts.to(*args, **kwargs)
         return Cage(verts, self.faces.to(device=verts.device))
+
+
+# ---------------------------------------------------------------------------------------------
+# viewer buffers: what a cagegs run stores next to the Gaussians (read by `cagegs_ns.ns.model`)
+# ---------------------------------------------------------------------------------------------
+
+CAGE_BUFFERS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
+    "cage_source_means": ((0, 3), torch.float32),
+    "cage_deformed_means": ((0, 3), torch.float32),
+    "cage_jacobian": ((0, 3, 3), torch.float32),
+    "cage_source_quats": ((0, 4), torch.float32),
+    "cage_source_scales": ((0, 3), torch.float32),
+    "cage_source_features_rest": ((0, 0, 3), torch.float32),
+    "cage_source_verts": ((0, 3), torch.float32),
+    "cage_deformed_verts": ((0, 3), torch.float32),
+    "cage_faces": ((0, 3), torch.int64),
+    "cage_lambda": ((), torch.float32),
+}
+"""Checkpoint buffers (``_model.<name>``) of a cagegs run: name -> (shape of the empty buffer of a
+model without a cage, dtype). The first six are per Gaussian ([N, ...]); the checkpoint is the
+source of truth for their shapes."""
+
+PER_GAUSSIAN_BUFFERS = (
+    "cage_source_means",
+    "cage_deformed_means",
+    "cage_jacobian",
+    "cage_source_quats",
+    "cage_source_scales",
+    "cage_source_features_rest",
+)
+"""The :data:`CAGE_BUFFERS` with one row per Gaussian."""
+
+SELECTION_BUFFERS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
+    "cage_obb_center": ((3,), torch.float32),
+    "cage_obb_rotation": ((3,), torch.float32),
+    "cage_obb_scale": ((3,), torch.float32),
+}
+"""Optional buffers of a run deformed within an object selection box (absent otherwise): the box
+centre [3], its rotation as roll, pitch, yaw in radians [3] (as nerfstudio's
+``OrientedBox.from_params``) and its full extents [3], in the run's world frame."""
+
+
+def viewer_buffers(
+    source: Splats,
+    deformed_means: Tensor,
+    jacobian: Tensor,
+    cage_src: Cage,
+    cage_dst: Cage,
+    lam: float,
+    position_only: bool = False,
+    selection_box: dict[str, Tensor] | None = None,
+) -> dict[str, Tensor]:
+    """The :data:`CAGE_BUFFERS` (and, with a selection box, :data:`SELECTION_BUFFERS`) of a run.
+
+    They let the viewer re-evaluate the deformation at any λ without MVC.
+
+    Args:
+        source: the N source Gaussians.
+        deformed_means: [N, 3] centres at λ = 1.
+        jacobian: [N, 3, 3] J at λ = 1. With ``position_only`` the identity is stored instead, so
+            the viewer's slider moves centres only, like the run itself.
+        cage_src: source cage.
+        cage_dst: deformed cage at λ = 1 (same faces).
+        lam: the λ the run is written at.
+        position_only: the run keeps rotations and scales (covariance ``keep``).
+        selection_box: optional ``{"center", "rotation", "scale"}`` tensors of shape [3].
+
+    Returns:
+        Buffer name -> CPU tensor in the schema's dtype.
+    """
+    f32 = torch.float32
+    jac = jacobian.detach().to("cpu", f32)
+    if position_only:
+        jac = torch.eye(3, dtype=f32).expand_as(jac).contiguous()
+    values = {
+        "cage_source_means": source.means,
+        "cage_deformed_means": deformed_means,
+        "cage_jacobian": jac,
+        "cage_source_quats": source.quats,
+        "cage_source_scales": source.scales,
+        "cage_source_features_rest": source.features_rest,
+        "cage_source_verts": cage_src.verts,
+        "cage_deformed_verts": cage_dst.verts,
+        "cage_faces": cage_src.faces,
+        "cage_lambda": torch.tensor(float(lam)),
+    }
+    out = {name: values[name].detach().to("cpu", dtype) for name, (_, dtype) in CAGE_BUFFERS.items()}
+    if selection_box is not None:
+        for key, (shape, dtype) in SELECTION_BUFFERS.items():
+            t = torch.as_tensor(selection_box[key.removeprefix("cage_obb_")]).detach().to("cpu", dtype)
+            if tuple(t.shape) != shape:
+                raise ValueError(f"selection box {key} must have shape {shape}, got {tuple(t.shape)}")
+            out[key] = t
+    return out

@@ -320,7 +320,7 @@ def test_learning_is_deterministic_with_the_seed():
     b = learn_cages(src, tgt, cfg, progress=False)
     assert torch.equal(a.cage_src.verts, b.cage_src.verts) and torch.equal(a.cage_dst.verts, b.cage_dst.verts)
     assert a.losses == b.losses
-    c = learn_cages(src, tgt, CageLearnConfig(**{**_FAST, "seed": 1}), progress=False)
+    c = learn_cages(src, tgt, CageLearnConfig(**_FAST), progress=False, seed=1)
     assert not torch.equal(a.cage_dst.verts, c.cage_dst.verts)
     # The global RNG is left alone.
     torch.manual_seed(123)
@@ -379,7 +379,7 @@ def test_keep_target_scale():
     tgt = 3.0 * _blob(1000, 1) + 5.0
     cfg = CageLearnConfig(**_FAST)
     own = learn_cages(src, tgt, cfg, progress=False)
-    big = learn_cages(src, tgt, CageLearnConfig(**{**_FAST, "keep_target_scale": True}), progress=False)
+    big = learn_cages(src, tgt, CageLearnConfig(**_FAST), progress=False, keep_target_scale=True)
     size = lambda c: float((c.verts.amax(0) - c.verts.amin(0)).norm())  # noqa: E731
     assert size(own.cage_dst) == pytest.approx(size(own.cage_src), rel=0.2)
     ratio = float(own.target_scale / own.source_scale)
@@ -430,8 +430,8 @@ def test_self_consistency_recovers_a_known_cage_deformation():
     tgt = tgt_n * s_s + c_s
     truth_disp = float((tgt_n - src_n).norm(dim=1).mean())
 
-    cfg = CageLearnConfig(num_steps=250, batch_size=512, encoder_points=1024, eval_samples=2000, seed=0)
-    r = learn_cages(src, tgt, cfg, progress=False)
+    cfg = CageLearnConfig(num_steps=250, batch_size=512, encoder_points=1024, eval_samples=2000)
+    r = learn_cages(src, tgt, cfg, progress=False, seed=0)
     # Where the learned deformation sends the source, in the target's normalised frame.
     phi_l, _ = mean_value_coordinates_chunked(src, r.cage_src.verts, r.cage_src.faces)
     moved_n = (phi_l @ r.cage_dst.verts - r.source_center) / r.source_scale

@@ -382,7 +382,7 @@ def deformed_run(example_run, tmp_path_factory):
     """A cagegs run made from the example run with the map x -> 2x (J = 2I), a cube cage of half-size 0.5."""
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
     from cagegs_ns.io.mesh import obj_text
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(example_run))
     n = splats.num

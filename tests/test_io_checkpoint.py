@@ -260,7 +260,8 @@ def test_eval_setup_any_run_reads_stock_runs(example_run, monkeypatch):
 
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from cagegs_ns.io.checkpoint import eval_setup_any_run, stock_checkpoints_loadable
+    from cagegs_ns.io.checkpoint import stock_checkpoints_loadable
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     monkeypatch.delenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", raising=False)
     monkeypatch.delenv("TORCH_FORCE_WEIGHTS_ONLY_LOAD", raising=False)

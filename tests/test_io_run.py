@@ -1,4 +1,4 @@
-"""Writing a new nerfstudio run (cagegs_ns.io.run_writer, cagegs_ns.io.atomic, cagegs_ns.ns.config_io).
+"""Writing a new nerfstudio run (cagegs_ns.ns.run_writer, cagegs_ns.io.atomic, cagegs_ns.ns.config_io).
 
 The runs written here are opened by stock nerfstudio: `eval_setup` in-process and `ns-export
 gaussian-splat` in a subprocess.
@@ -50,7 +50,7 @@ def source(example_run):
 @pytest.fixture(scope="module")
 def written(source, tmp_path_factory):
     """One cagegs run written from the example run, with the source's file hashes before and after."""
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     config, ckpt, splats, _ = source
     before = _tree_hashes(config.parent)
@@ -146,7 +146,7 @@ def test_ns_export_gaussian_splat_of_our_run(written, tmp_path):
 
 def test_deforming_a_deformed_run(written, tmp_path):
     """A cagegs run is a valid source: its cage buffers are replaced, never carried over stale."""
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     cfg_path, new, _, _, _ = written
     again = _deformed(new)
@@ -165,7 +165,7 @@ def test_deforming_a_deformed_run(written, tmp_path):
 def test_splatfacto_method_and_ply_only_runs_open(source, tmp_path):
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     config, ckpt, splats, _ = source
     cfg1 = write_run(
@@ -182,7 +182,7 @@ def test_splatfacto_method_and_ply_only_runs_open(source, tmp_path):
 
 
 def test_refuses_output_inside_source_run_or_existing(source, tmp_path):
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     config, ckpt, splats, _ = source
     before = _tree_hashes(config.parent)
@@ -213,7 +213,7 @@ def test_refuses_output_inside_source_run_or_existing(source, tmp_path):
 
 
 def test_failed_write_leaves_nothing(source, tmp_path, monkeypatch):
-    import cagegs_ns.io.run_writer as rw
+    import cagegs_ns.ns.run_writer as rw
 
     config, ckpt, splats, _ = source
 
@@ -281,8 +281,56 @@ def test_config_io_errors(tmp_path, example_run):
 def test_core_modules_do_not_import_nerfstudio():
     code = (
         "import cagegs_ns, cagegs_ns.io.ply, cagegs_ns.io.checkpoint, cagegs_ns.io.mesh, cagegs_ns.io.atomic, "
-        "cagegs_ns.io.run_writer, cagegs_ns.ns.config_io, cagegs_ns.example, sys; "
+        "cagegs_ns.ns.run_writer, cagegs_ns.ns.config_io, cagegs_ns.example, sys; "
         "bad = sorted(m for m in sys.modules if m.startswith('nerfstudio')); assert not bad, bad"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_written_config_is_nerfstudios_own_edit(written, source):
+    """The node-level YAML edit loads as exactly the config nerfstudio's objects give."""
+    import yaml
+
+    from cagegs_ns.ns.config_io import load_trainer_config, make_output_config
+    from cagegs_ns.ns.method import CageGSModelConfig
+
+    cfg_path, _, _, _, out_root = written
+    ref = make_output_config(
+        load_trainer_config(source[0]), out_root, "deformed", "cagegs", "2001-01-01_000000", CageGSModelConfig
+    )
+    ref.pipeline.model.interpolation = 1.0
+    got = yaml.load(cfg_path.read_text(), Loader=yaml.Loader)
+    assert got == ref
+    assert "!!python/object:cagegs_ns.ns.model.CageGSModelConfig" in cfg_path.read_text()
+
+
+def test_cagegs_model_fields_are_listed():
+    """`CAGEGS_MODEL_FIELDS` (dropped when a cagegs run is written as splatfacto) is complete."""
+    from dataclasses import fields
+
+    from nerfstudio.models.splatfacto import SplatfactoModelConfig
+
+    from cagegs_ns.ns.config_io import CAGEGS_MODEL_FIELDS
+    from cagegs_ns.ns.method import CageGSModelConfig
+
+    extra = {f.name for f in fields(CageGSModelConfig)} - {f.name for f in fields(SplatfactoModelConfig)}
+    assert extra == set(CAGEGS_MODEL_FIELDS)
+
+
+def test_writing_a_run_does_not_import_nerfstudio(source, tmp_path):
+    config = source[0]
+    code = (
+        "import sys, torch\n"
+        "from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint\n"
+        "from cagegs_ns.ns.run_writer import write_run\n"
+        f"config = {str(config)!r}\n"
+        "ckpt, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(config))\n"
+        "for m in ('cagegs', 'splatfacto'):\n"
+        f"    write_run(config, {str(tmp_path)!r}, 'x', splats, method_name=m, timestamp='t', source_ckpt=ckpt)\n"
+        "bad = sorted(m for m in sys.modules if m.startswith('nerfstudio')); assert not bad, bad\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "x" / "cagegs" / "t" / "config.yml").is_file()
+    assert (tmp_path / "x" / "splatfacto" / "t" / "config.yml").is_file()

@@ -101,8 +101,8 @@ def cage_run(example_run, tmp_path_factory):
     cage checkpoint's pipeline state, plain config).
     """
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
-    from cagegs_ns.io.run_writer import write_run
     from cagegs_ns.ns.model import deform_at_lambda
+    from cagegs_ns.ns.run_writer import write_run
 
     _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(example_run))
     assert splats.num == N and splats.sh_degree == SH_DEGREE
@@ -327,7 +327,7 @@ def test_slider_keeps_sh_of_runs_written_without_sh_rotation(cage_run, example_r
     import yaml
 
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     _, _, state, _ = cage_run
     _, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(example_run))

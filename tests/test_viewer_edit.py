@@ -255,7 +255,7 @@ def test_selection_box_buffers_load_travel_and_are_drawn(manual_run, tmp_path):
     from nerfstudio.viewer.viewer import Viewer
 
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
 
     config, _, _, _, _ = manual_run
     ckpt, splats, _ = load_splatfacto_checkpoint(find_latest_checkpoint(config))

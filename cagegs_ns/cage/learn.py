@@ -27,99 +27,68 @@ from cagegs_ns.types import Cage
 
 @dataclass
 class CageLearnConfig:
-    """Settings of per-pair cage learning."""
+    """Settings of per-pair cage learning (defaults follow NeuralCage where it has a value)."""
 
     num_steps: int = 300
-    """Adam steps. Ours: tuned on the dev pairs for 10–40 s per pair on 2 CPU cores (NeuralCage
-    trains a dataset for 12 epochs instead; there is no per-pair count to inherit)."""
+    """Adam steps of the network stage."""
     lr: float = 1e-3
-    """Adam learning rate of the encoder, merger and deformed-cage decoder (NeuralCage
-    ``option.py --lr`` default 0.001)."""
+    """Adam learning rate of the encoder, merger and deformed-cage decoder."""
     source_cage_lr_factor: float = 0.1
-    """Learning-rate factor of the source-cage decoder (NeuralCage ``cage_deformer_3d.py``:
-    ``nc_decoder`` at ``0.1 * opt.lr``)."""
+    """Learning-rate factor of the source-cage decoder."""
     warmup_fraction: float = 0.2
-    """Fraction of the steps during which the source cage and the encoder are frozen and only the
-    deformation is learned (NeuralCage ``--warmup_epochs`` 10 of ``--nepochs`` 50 = 0.2)."""
+    """Fraction of the steps during which only the deformation is learned (source cage and encoder
+    frozen)."""
     lr_decay_at: tuple[float, ...] = (0.8,)
-    """Fractions of the steps at which the learning rate is multiplied by ``lr_decay``. NeuralCage
-    uses ``StepLR(0.4 * nepochs, gamma=0.1)`` (drops at 40 % and 80 %); ours: one drop at 80 %,
-    because a few hundred per-pair steps need the full rate longer."""
+    """Fractions of the steps at which the learning rate is multiplied by ``lr_decay``."""
     lr_decay: float = 0.1
-    """Learning-rate factor at each ``lr_decay_at`` (NeuralCage: 0.1)."""
+    """Learning-rate factor at each ``lr_decay_at``."""
     grad_clip_value: float | None = 0.1
-    """Per-element gradient clamp (NeuralCage ``clamp_gradient(net, 0.1)``); None disables it."""
+    """Per-element gradient clamp; None disables it."""
     batch_size: int = 1024
-    """Source and target points drawn per step. NeuralCage trains on 1024 points per shape
-    (readme ``--num_point 1024``)."""
+    """Source and target points drawn per step."""
     encoder_points: int = 2048
-    """Points of each set fed to the encoder: one fixed subset for the whole run (ours; per-pair
-    optimisation gains nothing from re-drawing them, and a fixed input makes the returned cages
-    exactly the optimised ones)."""
+    """Points of each set fed to the encoder (one fixed subset for the whole run)."""
     bottleneck: int = 256
-    """Encoder code size b (NeuralCage readme ``--bottleneck_size 256``)."""
+    """Encoder code size."""
     template: str = "icosphere42"
-    """Cage template: ``icosphere42`` (NeuralCage's 42-vertex / 80-face sphere), ``icosphere<N>``,
-    ``sphere<N>`` (Fibonacci, exactly N vertices) or a path to a closed mesh."""
+    """Cage template: ``icosphere42`` (42 vertices, 80 faces), ``icosphere<N>``, ``sphere<N>``
+    (Fibonacci, exactly N vertices) or a path to a closed mesh."""
     margin: float = 0.1
-    """Relative clearance of the fitted template around the source samples (ours; NeuralCage
-    scales its unit template by 2 around shapes in [-1, 1]^3, which encloses a cube with ~3 %)."""
+    """Relative clearance of the fitted template around the source samples."""
     anisotropic_template: bool = False
-    """Stretch the template to the source's bounding-box aspect before fitting (ours). Tighter for
-    elongated shapes whose extremes are not at the bbox corners (a car: 0.77 → 0.74 of the identity
-    Chamfer), looser for box-like ones (a table top fills its corners), so off by default."""
+    """Stretch the template to the source's bounding-box aspect before fitting."""
     chamfer_weight: float = L.NEURALCAGE_WEIGHTS["chamfer"]
-    """Weight of the Chamfer alignment loss (NeuralCage ``--loss CD``, ``--loss_weight`` 1)."""
+    """Weight of the Chamfer alignment loss."""
     mvc_weight: float = L.NEURALCAGE_WEIGHTS["mvc"]
-    """Weight of MVC positivity (NeuralCage readme ``--mvc_weight 0.1``)."""
+    """Weight of the MVC positivity loss."""
     normal_weight: float = L.NEURALCAGE_WEIGHTS["normal"]
-    """Weight of normal preservation (NeuralCage readme ``--snormal_weight 0.1``)."""
+    """Weight of the normal preservation loss."""
     p2f_weight: float = L.NEURALCAGE_WEIGHTS["p2f"]
-    """Weight of the point-to-surface term (NeuralCage readme ``--p2f_weight 0.1``)."""
+    """Weight of the point-to-surface loss."""
     enclosure_weight: float = 10.0
-    """Weight of the enclosure term that keeps source samples inside C_s (ours: NeuralCage has no
-    such term; without it per-pair learning can pull C_s through thin parts, leaving samples
-    outside where MVC extrapolates). Only active while the source cage learns."""
+    """Weight of the enclosure term that keeps source samples inside C_s while the source cage
+    learns (not a NeuralCage loss; 0 disables it)."""
     enclosure_margin: float = 0.02
-    """Relative clearance the enclosure term asks for (samples within ``1 / (1 + m)`` of the way
-    from the centre to C_s are free)."""
+    """Relative clearance the enclosure term asks for."""
     ramp_shape_losses: bool = True
-    """Ramp the normal and p2f weights from a tenth to the full value over training (NeuralCage
-    ``linear_loss_weight``)."""
+    """Ramp the normal and point-to-surface weights from a tenth to the full value over training."""
     symmetry: str | None = None
     """Mirror axis of the optional symmetry loss (``"x"``: the plane x = 0 of the normalised frame);
-    None disables it (NeuralCage enables it only for symmetric categories)."""
+    None disables it."""
     symmetry_weight: float = L.NEURALCAGE_WEIGHTS["symmetry"]
-    """Weight of the symmetry loss when enabled (NeuralCage readme ``--sym_weight 0.5``)."""
+    """Weight of the symmetry loss when enabled."""
     knn: int = L.NEURALCAGE_KNN
-    """Patch size of the normal and p2f terms (NeuralCage: 16)."""
+    """Patch size of the normal and point-to-surface terms."""
     refine_steps: int = 200
     """Steps of a second stage that optimises the deformed cage's vertices directly, the learned
-    source cage fixed (ours; 0 disables it): the network's output is the start, the losses are the
-    same minus the source-cage terms (the source samples' coordinates are then computed once, so a
-    step costs a fraction of a network step). Measured (pairs.json protocol, CD after / identity,
-    without → with it): dev pairs mean 0.43 → 0.35 and worst 0.81 → 0.70; unseen pairs
-    (benchmarks/unseen_pairs.json) mean 0.43 → 0.30 and worst 0.69 → 0.56; 19 of the 20 pairs
-    improve, ChairNoArms2 → ChairNoArms9 gets worse (0.54 → 0.60). About +10 s a pair on one CPU
-    core."""
+    source cage fixed (0 disables it)."""
     refine_lr: float = 5e-3
-    """Adam learning rate of the refinement stage (normalised frame, cage vertices; 2e-3 measured
-    less effective on the table and car pairs)."""
+    """Adam learning rate of the refinement stage."""
     eval_samples: int = 5000
-    """Points of each set used for the Chamfer before/after report (ours)."""
-    keep_target_scale: bool = False
-    """Give the deformed cage the target's size instead of the source's (centred where the source
-    was); the source cage always stays in the source's world frame."""
-    seed: int = 0
-    """Seed of the network initialisation and of the per-step subsets."""
-    device: str | None = None
-    """Torch device; None uses the device of the source points."""
+    """Points of each set used for the Chamfer before/after report."""
     cuda_graph: bool = True
-    """On CUDA, capture each stage's training step once as a CUDA graph and replay it for the
-    remaining steps (ours). An eager step launches a few thousand small kernels and is bound by
-    their launch cost; a replay launches them as one (H100, default settings: 2.2 s for the 500
-    steps against 8.7 s eager). The first ``GRAPH_WARMUP`` steps of each stage run eagerly; a
-    capture that fails falls back to eager steps with one warning."""
+    """On CUDA, capture each stage's training step once as a CUDA graph and replay it (a capture
+    that fails falls back to eager steps with one warning)."""
 
 
 @dataclass
@@ -129,7 +98,7 @@ class LearnedCages:
     Attributes:
         cage_src: C_s in the source's world frame.
         cage_dst: C_s→t in the source's world frame (or with the target's scale, see
-            ``CageLearnConfig.keep_target_scale``); same faces and vertex order as cage_src.
+            ``keep_target_scale`` of :func:`learn_cages`); same faces and vertex order as cage_src.
         losses: per step, the weighted loss terms and their sum (``"total"``).
         chamfer_before: Chamfer distance of source vs target, normalised frame.
         chamfer_after: Chamfer distance of deformed source vs target, normalised frame.
@@ -142,7 +111,7 @@ class LearnedCages:
         source_center, source_scale, target_center, target_scale: the normalisations
             (``normalised = (world - center) / scale``).
         outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
-        config: the settings used, as a dict.
+        config: the settings used, as a dict (with ``seed`` and ``keep_target_scale``).
         cuda_graph: True when training steps were replayed from CUDA graphs and no capture failed.
     """
 
@@ -550,6 +519,9 @@ def learn_cages(
     config: CageLearnConfig | None = None,
     source_normals: Tensor | None = None,
     progress: bool = True,
+    *,
+    seed: int = 0,
+    keep_target_scale: bool = False,
 ) -> LearnedCages:
     """Learn (C_s, C_s→t) for one source/target pair.
 
@@ -563,6 +535,11 @@ def learn_cages(
             flat Gaussians. When given, the normal-preservation term compares the deformed
             patches' PCA normals with them instead of with the source patches' PCA normals.
         progress: show a rich progress bar with the loss terms.
+        seed: seed of the network initialisation and of the per-step subsets.
+        keep_target_scale: give the deformed cage the target's size instead of the source's
+            (centred where the source was); the source cage always stays in the source's frame.
+
+    Learning runs on the device of ``source_points``.
 
     Returns:
         The cages in the source's world frame, the loss curve, the Chamfer distance before and
@@ -570,7 +547,7 @@ def learn_cages(
     """
     cfg = config or CageLearnConfig()
     t0 = time.perf_counter()
-    device = torch.device(cfg.device) if cfg.device else source_points.device
+    device = source_points.device
     src_w = _check_points(source_points, "source points").to(device)
     tgt_w = _check_points(target_points, "target points").to(device)
     if source_normals is not None:
@@ -594,10 +571,10 @@ def learn_cages(
     faces = c0.faces.to(device)
     laps.lap("setup.template")
 
-    gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
     fork_devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=fork_devices):
-        torch.manual_seed(cfg.seed)
+        torch.manual_seed(seed)
         net = CageNetwork(c0.verts, cfg.bottleneck).to(device)
     laps.lap("setup.network")
 
@@ -721,10 +698,10 @@ def learn_cages(
         outside = float((w_e <= 0).to(torch.float64).mean())
     t_eval = time.perf_counter() - t2
 
-    dst_center, dst_scale = s_center, (t_scale if cfg.keep_target_scale else s_scale)
+    dst_center, dst_scale = s_center, (t_scale if keep_target_scale else s_scale)
     world_src = Cage(cage_src * s_scale + s_center, faces)
     world_dst = Cage(cage_dst * dst_scale + dst_center, faces)
-    cfg_dict = asdict(cfg)
+    cfg_dict = {**asdict(cfg), "seed": int(seed), "keep_target_scale": bool(keep_target_scale)}
     return LearnedCages(
         cage_src=world_src,
         cage_dst=world_dst,

@@ -2,119 +2,154 @@
 
 Examples:
     ns-cage-deform --load-config outputs/chair/splatfacto/2024-01-01_000000/config.yml --target chair.obj
+    ns-cage-deform --preset preview --load-config .../config.yml --target chair.obj
     ns-cage-deform --load-config .../config.yml --source-cage cage.obj --deformed-cage edited.obj
     ns-cage-deform --load-ply scene.ply --target other.ply --output-ply deformed.ply
+
+The command only builds a :class:`cagegs_ns.job.Job` from the flags and runs it.
 """
 
 from __future__ import annotations
 
+import math
 import sys
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal, Optional, Tuple, Union
+from typing import Optional
 
 import tyro
+from rich.console import Console
+from typing_extensions import Annotated
 
 from cagegs_ns.cage.learn import CageLearnConfig
+from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
+from cagegs_ns.job import Job, run
+from cagegs_ns.ops.deform import DeformSettings
+from cagegs_ns.presets import preset_names
+
+_PRESET_METAVAR = "{" + ",".join(preset_names()) + "}"
 
 
 @dataclass
-class DeformCommand:
+class _DeformFlags(DeformSettings):
+    """How the Gaussians follow the cage."""
+
+    def __post_init__(self) -> None:
+        """Checked when the job is built, so that a bad value is one error line."""
+
+
+@dataclass
+class DeformCommand(Job):
     """Deform a trained splatfacto model onto a target shape with a learned (or given) cage and
     write a new nerfstudio run (the source run is never modified)."""
 
-    load_config: Optional[Path] = None
-    """Source splatfacto run: its config.yml. The latest step-*.ckpt beside it is used."""
-    load_ply: Optional[Path] = None
-    """Source as a 3DGS .ply (original trainer layout or SuperSplat compressed) instead of a run."""
-    target: Optional[Path] = None
-    """Target shape: mesh (.obj .ply .stl .off .glb), point cloud (.ply .xyz .txt .npy), 3DGS .ply or
-    another splatfacto run's config.yml."""
-    target_type: Literal["auto", "mesh", "points", "gaussians", "image"] = "auto"
-    """How to read --target; auto detects by content (a config.yml or a 3DGS .ply is "gaussians")."""
-    target_up: Optional[str] = None
-    """Up axis of the target (x, y, z, -x, -y, -z); it is rotated to the source's y-up frame."""
-    source_up: str = "y"
-    """Up axis of the source run (nerfstudio's Blender scenes are z-up); with --target-up the target is
-    rotated from its up axis to this one."""
-    target_yaw: Union[float, Literal["auto"]] = 0.0
-    """Rotation of the target about its up axis in degrees, applied after --target-up; "auto" tries
-    0/90/180/270 about the source's up axis and keeps the one with the lowest Chamfer distance to the
-    source (written into deform_report.json)."""
-    target_transform: Optional[Tuple[float, ...]] = None
-    """Row-major 4x4 matrix (16 numbers) applied to the target after up/yaw."""
-    target_camera: Optional[int] = None
-    """Image targets: index of a camera of the source run."""
-    target_camera_json: Optional[Path] = None
-    """Image targets: a camera as JSON (intrinsics and camera-to-world)."""
-    target_text: Optional[str] = None
-    """Text prompt turned into a target by a --proxy-generator plug-in."""
-    proxy_generator: Optional[str] = None
-    """Name of an installed proxy generator (entry-point group cagegs_ns.proxy_generators)."""
-    source_cage: Optional[Path] = None
-    """Manual deformation: the source cage (any closed mesh trimesh reads). Skips learning."""
-    deformed_cage: Optional[Path] = None
-    """Manual deformation: the edited copy of --source-cage (same vertices and faces)."""
-    interpolation: float = 1.0
-    """Deformation magnitude: C(l) = l*C' + (1-l)*C. 0 = source, 1 = full; outside [0,1] extrapolates."""
-    num_samples: int = 30_000
-    """Number of source and target points used to learn the cage."""
-    crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
-    """xmin ymin zmin xmax ymax zmax: learn the cage from the Gaussians inside this box only."""
-    source_filter: Literal["none", "density"] = "none"
-    """density: learn the cage from the dense core of the source samples only, dropping sparsely
-    scattered Gaussians (floaters, background) when their k-NN spacing is clearly apart from the
-    object's; none: use every sample (a warning names the scattered ones when there are any)."""
-    keep_target_scale: bool = False
-    """Write the result at the target's scale instead of the source's."""
-    jacobian: Literal["exact", "sampled"] = "exact"
-    """exact: J for every Gaussian; sampled: the paper's autograd on samples + nearest neighbour."""
-    jacobian_samples: int = 10_000
-    """Gaussians with an autograd Jacobian in --jacobian sampled (the paper uses 10,000)."""
-    covariance: Literal["jacobian", "keep"] = "jacobian"
-    """jacobian: rotate/stretch every Gaussian by J; keep: move centres only (baseline)."""
-    mode: Literal["cage", "bbox"] = "cage"
-    """cage: mean value coordinates; bbox: anisotropic bounding-box scaling (baseline)."""
-    outside: Literal["deform", "keep"] = "deform"
-    """Gaussians outside the source cage: deform (extrapolate the cage map) or keep them as they are."""
-    rotate_sh: bool = True
-    """Rotate view-dependent colour (SH degrees 1-3) with the local rotation of the deformation."""
-    learn: CageLearnConfig = field(default_factory=CageLearnConfig)
-    """Cage learning settings (network, losses, steps)."""
-    silhouette: SilhouetteFitConfig = field(default_factory=SilhouetteFitConfig)
-    """Image targets: silhouette fit settings (steps, weights, mask background, resolution)."""
-    method: Literal["cagegs", "splatfacto"] = "cagegs"
-    """Method of the written run: cagegs (viewer slider and cages) or plain splatfacto."""
-    output_dir: Optional[Path] = None
-    """Root of the new run; default: the source run's output root (nerfstudio's output_dir)."""
-    experiment_name: Optional[str] = None
-    """Experiment name of the new run; default: the source's."""
-    timestamp: Optional[str] = None
-    """Timestamp folder of the new run; default: now."""
-    output_ply: Optional[Path] = None
-    """Also (or, with --load-ply, only) write the result as a standard 3DGS .ply."""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """auto uses CUDA when it is available."""
-    seed: int = 0
-    """Random seed (sampling, learning)."""
-    report_png: bool = True
-    """Write a PNG of samples, target and cages into the run."""
+    preset: Annotated[str, tyro.conf.arg(metavar=_PRESET_METAVAR)] = "default"
+    """Named settings to start from (configs/); flags change single settings on top."""
+    deform: Annotated[_DeformFlags, tyro.conf.OmitArgPrefixes] = field(default_factory=_DeformFlags)
+    """How the Gaussians follow the cage."""
     verbose: bool = False
     """Show full tracebacks on errors."""
 
-    def main(self) -> int:
-        from cagegs_ns.pipeline import run_deform
+    def to_job(self) -> Job:
+        """The job these flags describe.
 
-        return run_deform(self)
+        Raises:
+            ValueError: an invalid deformation setting.
+        """
+        groups = {f.name: getattr(self, f.name) for f in fields(Job)}
+        groups["deform"] = DeformSettings(
+            **{f.name: getattr(self.deform, f.name) for f in fields(DeformSettings)}
+        )
+        return Job(**groups)
+
+    def main(self) -> int:
+        if not math.isfinite(self.deform.interpolation):
+            raise CageGSError(f"--interpolation must be a finite number, got {self.deform.interpolation}")
+        if self.preset != getattr(self, "_preset_applied", "default"):
+            raise CageGSError(
+                f"--preset {self.preset} was not applied: build the command with "
+                "cagegs_ns.cli.deform.parse_command"
+            )
+        return run_and_report(self.to_job())
+
+
+@dataclass
+class _BriefDeform(_DeformFlags):
+    """How the Gaussians follow the cage (more: --help-all)."""
+
+    jacobian_batch: tyro.conf.Suppress[int] = DeformSettings.jacobian_batch
+    jacobian_backend: tyro.conf.Suppress[str] = DeformSettings.jacobian_backend
+    chunk_elements: tyro.conf.Suppress[Optional[int]] = DeformSettings.chunk_elements
+    gaussian_chunk: tyro.conf.Suppress[int] = DeformSettings.gaussian_chunk
+    min_scale: tyro.conf.Suppress[float] = DeformSettings.min_scale
+
+
+@dataclass
+class _BriefHelp(DeformCommand):
+    """Deform a trained splatfacto model onto a target shape with a learned (or given) cage and
+    write a new nerfstudio run (the source run is never modified). Expert settings of cage
+    learning (--learn.*) and of image targets (--silhouette.*): ns-cage-deform --help-all."""
+
+    deform: Annotated[_BriefDeform, tyro.conf.OmitArgPrefixes] = field(default_factory=_BriefDeform)
+    learn: tyro.conf.Suppress[CageLearnConfig] = field(default_factory=CageLearnConfig)
+    silhouette: tyro.conf.Suppress[SilhouetteFitConfig] = field(default_factory=SilhouetteFitConfig)
+
+
+def _preset_arg(args: Sequence[str]) -> str:
+    """The value of ``--preset`` in ``args`` (the last one wins, as in tyro), else "default"."""
+    name = "default"
+    for i, a in enumerate(args):
+        if a == "--preset" and i + 1 < len(args):
+            name = args[i + 1]
+        elif a.startswith("--preset="):
+            name = a.split("=", 1)[1]
+    return name
+
+
+def parse_command(args: Sequence[str] | None = None) -> DeformCommand:
+    """Parses ``ns-cage-deform`` flags: the ``--preset`` settings first, the other flags on top.
+
+    ``--help`` shows the common flags, ``--help-all`` every flag.
+    """
+    args = list(sys.argv[1:] if args is None else args)
+    name = _preset_arg(args)
+    if "--help-all" in args:
+        return tyro.cli(DeformCommand, args=["--help"])
+    if "-h" in args or "--help" in args:
+        return tyro.cli(_BriefHelp, args=["--help"])
+    base = DeformCommand.from_preset(name) if name in preset_names() else DeformCommand()
+    cmd = tyro.cli(DeformCommand, args=args, default=base)
+    if cmd.preset not in preset_names():
+        raise CageGSError(f"no preset {cmd.preset!r}; known presets: {', '.join(preset_names())}")
+    cmd._preset_applied = name  # type: ignore[attr-defined]
+    return cmd
+
+
+def run_and_report(job: Job) -> int:
+    """Runs ``job`` and prints how to open the result (each command whole, on its own line)."""
+    outcome = run(job)
+    if outcome.config_path is not None:
+        config = outcome.config_path
+        out = Console(soft_wrap=True, highlight=False)
+        out.print(f"[bold green]new run[/bold green] {config}")
+        out.print("  view:", markup=False)
+        out.print(f"    ns-viewer --load-config {config}", markup=False)
+        out.print("  export:", markup=False)
+        out.print(
+            f"    ns-export gaussian-splat --load-config {config} --output-dir {Path(config).parent / 'export'}",
+            markup=False,
+        )
+    return 0
 
 
 def entrypoint() -> None:
     """Console script entry point."""
     from cagegs_ns.cli._common import run_cli
 
-    cmd = tyro.cli(DeformCommand)
-    sys.exit(run_cli(cmd.main, verbose=cmd.verbose))
+    args = sys.argv[1:]
+    sys.exit(run_cli(lambda: parse_command(args).main(), verbose="--verbose" in args))
 
 
 if __name__ == "__main__":

@@ -47,8 +47,9 @@ class ExampleCommand:
         keep_tool_caches_private()
         import trimesh  # noqa: F401  (fail early with a clear message if missing)
 
-        from cagegs_ns.cli.deform import DeformCommand
+        from cagegs_ns.cli.deform import run_and_report
         from cagegs_ns.example import make_procedural_scene, make_procedural_target_mesh
+        from cagegs_ns.job import Job, Runtime, Source, Target
         from cagegs_ns.ns.example_run import make_example_run
 
         console = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -65,18 +66,22 @@ class ExampleCommand:
         make_procedural_target_mesh().export(target)
         console.print(f"[bold]example[/bold] source run:\n{config}")
         console.print(f"[bold]example[/bold] target mesh:\n{target}")
-        cmd = DeformCommand(load_config=config, target=target, device=self.device, seed=self.seed)
-        select_object(cmd, scene, console)
-        cmd.learn.num_steps = self.steps
-        cmd.learn.refine_steps = self.refine_steps
-        return cmd.main()
+        job = Job(
+            source=Source(config=config),
+            target=Target(path=target),
+            runtime=Runtime(device=self.device, seed=self.seed),
+        )
+        select_object(job, scene, console)
+        job.learn.num_steps = self.steps
+        job.learn.refine_steps = self.refine_steps
+        return run_and_report(job)
 
 
-def select_object(cmd, scene, console: Console) -> None:
+def select_object(job, scene, console: Console) -> None:
     """Deform only the scene's chair: the Gaussians in a box around it; the rest stays as it is."""
     lo_hi = scene.crop_box()
-    cmd.crop_box = lo_hi
-    cmd.outside = "keep"
+    job.selection.crop_box = lo_hi
+    job.deform.outside = "keep"
     console.print(
         "[bold]example[/bold] selecting the chair with --crop-box "
         + " ".join(f"{v:g}" for v in lo_hi)

@@ -54,7 +54,7 @@ def load_pipeline(config_path: str | os.PathLike, background: str = "white") -> 
     if background not in ("white", "black"):
         raise ValueError(f"background must be 'white' or 'black', got {background!r}")
     require_cuda()
-    from cagegs_ns.io.checkpoint import eval_setup_any_run
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     _, pipeline, _, _ = eval_setup_any_run(config_path, test_mode="inference")
     pipeline.model.eval()

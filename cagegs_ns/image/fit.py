@@ -90,8 +90,6 @@ class SilhouetteFitConfig:
     """2D dilation of the projected Gaussians in pixels² (gsplat's default)."""
     log_every: int = 5
     """Record the loss terms and IoU every this many steps."""
-    seed: int = 0
-    """Seed of the per-step subsets."""
 
     def __post_init__(self) -> None:
         if self.num_steps < 0:
@@ -305,6 +303,7 @@ def fit_cage_to_silhouettes(
     config: SilhouetteFitConfig | None = None,
     device: torch.device | str | None = None,
     progress: bool = False,
+    seed: int = 0,
 ) -> tuple[Cage, SilhouetteFitReport]:
     """Optimise the deformed cage so that the deformed source's silhouettes match the targets.
 
@@ -316,6 +315,7 @@ def fit_cage_to_silhouettes(
         config: settings (defaults: ``SilhouetteFitConfig()``).
         device: where to run (default: the splats' device).
         progress: show a rich progress bar.
+        seed: seed of the per-step subsets.
 
     Returns:
         cage_dst: the deformed cage C' (float64, on the CPU, faces of ``cage_src``).
@@ -360,7 +360,7 @@ def fit_cage_to_silhouettes(
     opt = torch.optim.Adam([offsets], lr=cfg.lr * scale)
     gamma = cfg.lr_final_fraction ** (1.0 / max(1, cfg.num_steps))
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(seed)
     opaque = torch.nonzero(deformer.opacities >= cfg.chamfer2d_min_opacity)[:, 0]
     if opaque.numel() == 0:
         opaque = torch.arange(deformer.num, device=dev)

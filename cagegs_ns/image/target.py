@@ -335,6 +335,7 @@ def run_silhouette_fit(
     progress: bool = True,
     report_png: bool = True,
     title: str = "silhouette fit",
+    seed: int = 0,
 ) -> SilhouetteFitResult:
     """Fit the source cage around the source and the deformed cage to the image targets.
 
@@ -351,6 +352,7 @@ def run_silhouette_fit(
         progress: show a progress bar.
         report_png: also draw the report PNG.
         title: PNG title.
+        seed: seed of the fit's per-step subsets.
     """
     from cagegs_ns.cage.template import fit_template, resolve_template
 
@@ -376,7 +378,9 @@ def run_silhouette_fit(
         )
     except ValueError as e:
         raise CageGSError(f"could not fit the cage template around the source: {e}") from None
-    cage_dst, report = fit_cage_to_silhouettes(splats.to(dev), cage_src, spec.targets, cfg, dev, progress)
+    cage_dst, report = fit_cage_to_silhouettes(
+        splats.to(dev), cage_src, spec.targets, cfg, dev, progress, seed=seed
+    )
     report_json = {"kind": "image", "targets": spec.to_json(), "fit": report.to_json()}
     png = None
     if report_png:

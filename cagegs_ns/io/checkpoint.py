@@ -133,15 +133,6 @@ def stock_checkpoints_loadable() -> Iterator[None]:
             os.environ[key] = old
 
 
-def eval_setup_any_run(config_path: str | os.PathLike, test_mode: str = "inference") -> Any:
-    """nerfstudio's ``eval_setup`` for our runs and stock splatfacto runs alike (see
-    :func:`stock_checkpoints_loadable`); returns its ``(config, pipeline, checkpoint_path, step)``."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    with stock_checkpoints_loadable():
-        return eval_setup(Path(config_path), test_mode=test_mode)
-
-
 def splats_from_pipeline_state(state: dict[str, Any], what: str = "checkpoint") -> Splats:
     """Splats from a splatfacto pipeline state dict (see `load_splatfacto_checkpoint`)."""
     keys = _gauss_keys(state, what)

@@ -47,30 +47,7 @@ from nerfstudio.viewer.viewer_elements import (
 from torch import Tensor
 
 from cagegs_ns.cage.edit import LatestWins
-from cagegs_ns.types import Splats
-
-CAGE_BUFFERS: Dict[str, Tuple[Tuple[int, ...], torch.dtype]] = {
-    "cage_source_means": ((0, 3), torch.float32),
-    "cage_deformed_means": ((0, 3), torch.float32),
-    "cage_jacobian": ((0, 3, 3), torch.float32),
-    "cage_source_quats": ((0, 4), torch.float32),
-    "cage_source_scales": ((0, 3), torch.float32),
-    "cage_source_features_rest": ((0, 0, 3), torch.float32),
-    "cage_source_verts": ((0, 3), torch.float32),
-    "cage_deformed_verts": ((0, 3), torch.float32),
-    "cage_faces": ((0, 3), torch.int64),
-    "cage_lambda": ((), torch.float32),
-}
-"""Buffer name -> (empty shape at init, dtype). The first six are per Gaussian ([N, ...])."""
-
-PER_GAUSSIAN_BUFFERS = (
-    "cage_source_means",
-    "cage_deformed_means",
-    "cage_jacobian",
-    "cage_source_quats",
-    "cage_source_scales",
-    "cage_source_features_rest",
-)
+from cagegs_ns.types import CAGE_BUFFERS, PER_GAUSSIAN_BUFFERS, Splats
 
 SLIDER_NAME = "Deformation λ"
 SHOW_CAGES_NAME = "Show cages"
@@ -534,7 +511,7 @@ class CageGSModel(SplatfactoModel):
             path: where (default: ``cage_edited_<time>.obj`` in the run directory).
         """
         from cagegs_ns.io.mesh import write_obj
-        from cagegs_ns.io.run_writer import default_timestamp
+        from cagegs_ns.ns.run_writer import default_timestamp
 
         if path is None:
             if self.run_dir is None:
@@ -709,7 +686,7 @@ class CageGSModel(SplatfactoModel):
     def write_run_at_current_lambda(self, run_dir: Optional[Path] = None) -> Path:
         """Write the Gaussians at the current λ as a new cagegs run beside `run_dir`.
 
-        Uses `cagegs_ns.io.run_writer.write_run` (atomic): the new run holds the source config, the
+        Uses `cagegs_ns.ns.run_writer.write_run` (atomic): the new run holds the source config, the
         checkpoint with the current Gaussians, the `cage_*` buffers with `cage_lambda` = λ, and the
         source run's other files, in a new timestamp folder.
 
@@ -794,7 +771,7 @@ def write_run_at_lambda(run_dir: Path, model: CageGSModel) -> Path:
         load_splatfacto_checkpoint,
         splats_from_pipeline_state,
     )
-    from cagegs_ns.io.run_writer import default_timestamp, write_run
+    from cagegs_ns.ns.run_writer import default_timestamp, write_run
 
     run_dir = Path(run_dir).resolve()
     config_path = run_dir / "config.yml"

@@ -11,7 +11,8 @@ Two stages (DESIGN.md §4-7):
    the polar rotation of J(λ); opacities and features_dc are unchanged.
 
 :func:`apply_deformation_fast` is the same second stage in the working dtype (float32 on GPU) for
-the viewer's λ slider (:class:`FastDeformGraph` replays it as a CUDA graph); :func:`deform_splats` runs both stages with timings.
+the viewer's λ slider (:class:`FastDeformGraph` replays it as a CUDA graph); :func:`deform_splats` runs both
+stages with timings (the deform stage of :mod:`cagegs_ns.job`).
 """
 
 from __future__ import annotations
@@ -60,42 +61,35 @@ _CHOICES = {
 class DeformSettings:
     """How Gaussians follow the cage."""
 
-    jacobian: Literal["exact", "sampled"] = "exact"
-    """'exact': J of every Gaussian by AD of the closed-form MVC; 'sampled': the paper's scheme (J at
-    `jacobian_samples` random Gaussians, nearest sample's J elsewhere), for comparisons."""
-    jacobian_samples: int = 10_000
-    """Sampled Gaussians of the 'sampled' scheme."""
-    jacobian_batch: int = 200
-    """Gaussians per autograd batch of the 'sampled' scheme."""
-    jacobian_backend: Literal["auto", "native", "torch"] = "auto"
-    """How the 'exact' scheme computes J: 'native', the fused MVC-Jacobian kernel
-    (:mod:`cagegs_ns.ops.native`); 'torch', reverse-mode AD in PyTorch; 'auto', the kernel when it
-    builds on this machine, else PyTorch (``CAGEGS_NATIVE=0`` forces PyTorch)."""
-    covariance: Literal["jacobian", "keep"] = "jacobian"
-    """'jacobian': Σ' = J Σ J^T via the SVD of J·R·S; 'keep': rotations and scales unchanged (a
-    position-only baseline as in NeuralCage/GSDeformer-style methods; set `rotate_sh` False too for a
-    strictly position-only result)."""
-    outside: Literal["deform", "keep"] = "deform"
-    """Gaussians outside the source cage: 'deform' extrapolates the MVC map, 'keep' leaves them as
-    they are (μ' = μ, J = I)."""
     interpolation: float = 1.0
-    """λ of C(λ) = λC' + (1-λ)C used by `deform_splats` (0 = source, 1 = deformed; extrapolation is
-    allowed)."""
+    """Deformation magnitude λ of C(λ) = λ·C' + (1-λ)·C: 0 = source, 1 = full, others extrapolate."""
+    jacobian: Literal["exact", "sampled"] = "exact"
+    """exact: J of every Gaussian; sampled: the paper's autograd J at sampled Gaussians, copied to the rest."""
+    jacobian_samples: int = 10_000
+    """Gaussians with an autograd Jacobian in the sampled scheme."""
+    jacobian_batch: int = 200
+    """Gaussians per autograd batch of the sampled scheme."""
+    jacobian_backend: Literal["auto", "native", "torch"] = "auto"
+    """Exact J by the fused kernel (native), by PyTorch AD (torch), or the kernel where it builds (auto)."""
+    covariance: Literal["jacobian", "keep"] = "jacobian"
+    """jacobian: rotate and stretch every Gaussian by J (SVD of J·R·S); keep: move centres only."""
     rotate_sh: bool = True
-    """Rotate view-dependent colour (SH degrees 1-3) by the polar rotation of J."""
+    """Rotate view-dependent colour (SH degrees 1-3) with the deformation (never with covariance keep)."""
+    mode: Literal["cage", "bbox"] = "cage"
+    """cage: mean value coordinates; bbox: per-axis scaling of the cage's bounding box (a baseline)."""
+    outside: Literal["deform", "keep"] = "deform"
+    """Gaussians outside the source cage: deform (extrapolate the cage map) or keep them as they are."""
     chunk_elements: int | None = None
     """Point-face pairs per MVC chunk (None: a device-dependent default)."""
     gaussian_chunk: int = 32_768
-    """Gaussians per chunk of the covariance/SH update on CPU (its float64 temporaries take about
-    10 KB per Gaussian, mostly the SH rotation's); on CUDA the chunks are
-    :data:`REFERENCE_CUDA_CHUNK` (float64) and :data:`FAST_CUDA_CHUNK` (fast path)."""
-    seed: int = 0
-    """Seed of the 'sampled' scheme's sample choice."""
-    mode: Literal["cage", "bbox"] = "cage"
-    """'cage': MVC map; 'bbox': baseline mapping the source cage's bounding box onto the deformed
-    cage's one by a per-axis scale and translation (J diagonal)."""
+    """Gaussians per chunk of the covariance/SH update on the CPU."""
     min_scale: float = DEFAULT_MIN_SCALE
     """Absolute floor of the deformed scales (before the log)."""
+
+    @property
+    def rotates_sh(self) -> bool:
+        """Whether the SH colour is rotated: ``rotate_sh``, and never when only centres move."""
+        return self.rotate_sh and self.covariance != "keep"
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -144,7 +138,7 @@ class DeformField:
 def _check_lambda(lam: float) -> float:
     lam = float(lam)
     if math.isnan(lam):
-        raise ValueError("interpolation λ is NaN")
+        raise ValueError("interpolation λ is NaN (it must be a finite number)")
     if math.isinf(lam):
         raise ValueError(f"interpolation λ must be finite, got {lam}")
     return lam
@@ -229,6 +223,7 @@ def compute_deformation(
     cage_dst: Cage,
     settings: DeformSettings | None = None,
     progress: Progress | None = None,
+    seed: int = 0,
 ) -> DeformField:
     """Deformed centres and Jacobians of every Gaussian at λ = 1.
 
@@ -238,6 +233,7 @@ def compute_deformation(
         cage_dst: deformed cage C' (same faces and vertex order).
         settings: jacobian scheme, outside policy, mode, chunking (defaults if None).
         progress: optional ``progress(done, total)`` callback (exact scheme only).
+        seed: seed of the sampled scheme's choice of Gaussians.
 
     Returns:
         DeformField on ``means``' device. Non-finite centres are left untouched (μ' = μ, J = I) and
@@ -280,7 +276,7 @@ def compute_deformation(
             cage_src.faces,
             num_samples=settings.jacobian_samples,
             batch_size=settings.jacobian_batch,
-            seed=settings.seed,
+            seed=seed,
         )
         inside = wsum > 0
         stats["jacobian_samples"] = int(sample_idx.numel())
@@ -370,7 +366,7 @@ def apply_deformation(
         if settings.covariance == "jacobian":
             quats, scales = update_covariance(quats, scales, jac, settings.min_scale)
         rest = splats.features_rest[sl].to(f64)
-        if settings.rotate_sh and rest.shape[1] > 0:
+        if settings.rotates_sh and rest.shape[1] > 0:
             rest = rotate_sh(rest, polar_rotation(jac), NUM_DIRECTIONS)
         outs = (means, quats, scales, rest)
         srcs = (splats.means[sl], splats.quats[sl], splats.scales[sl], splats.features_rest[sl])
@@ -461,7 +457,7 @@ def _fast_core(
     means_out = torch.lerp(splats.means, deformed_means.to(device=device, dtype=dtype), lam)
     quats_out, scales_out, rest_out = splats.quats, splats.scales, splats.features_rest
     do_cov = settings.covariance == "jacobian"
-    do_sh = settings.rotate_sh and splats.features_rest.shape[1] > 0
+    do_sh = settings.rotates_sh and splats.features_rest.shape[1] > 0
     if do_cov:
         quats_out, scales_out = torch.empty_like(splats.quats), torch.empty_like(splats.scales)
     if do_sh:
@@ -579,6 +575,7 @@ def deform_splats(
     cage_dst: Cage,
     settings: DeformSettings | None = None,
     progress: Progress | None = None,
+    seed: int = 0,
 ) -> tuple[Splats, DeformField, dict[str, Any]]:
     """Deform Gaussians by a cage pair at ``settings.interpolation`` (both stages, timed).
 
@@ -588,6 +585,7 @@ def deform_splats(
         cage_dst: deformed cage C' (same faces).
         settings: options (defaults if None).
         progress: optional ``progress(done, total)`` callback of the MVC/Jacobian stage.
+        seed: seed of the sampled Jacobian scheme.
 
     Returns:
         splats: the deformed Gaussians (input dtypes and device).
@@ -599,7 +597,7 @@ def deform_splats(
     device = splats.means.device
     _sync(device)
     t0 = time.perf_counter()
-    field_ = compute_deformation(splats.means, cage_src, cage_dst, settings, progress)
+    field_ = compute_deformation(splats.means, cage_src, cage_dst, settings, progress, seed)
     _sync(device)
     t1 = time.perf_counter()
     out, apply_stats = apply_deformation(splats, field_, settings.interpolation, settings)

@@ -22,7 +22,7 @@ import torch  # noqa: E402
 
 
 def load(config: Path):
-    from cagegs_ns.io.checkpoint import eval_setup_any_run
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     _, pipeline, _, _ = eval_setup_any_run(config, test_mode="inference")
     pipeline.model.eval()

@@ -141,7 +141,7 @@ def main() -> None:
     deformer = LinearCageDeformer.from_splats(splats, cage_src, dtype=torch.float32, device=dev)
     _sync()
     times["mvc_gradients"] = time.perf_counter() - t0
-    cfg = SilhouetteFitConfig(num_steps=args.steps, max_resolution=args.resolution, seed=args.seed)
+    cfg = SilhouetteFitConfig(num_steps=args.steps, max_resolution=args.resolution)
     keep = (deformer.opacities >= cfg.min_opacity) & deformer.inside
     with torch.no_grad():
         targets = render_silhouettes(deformer.index(keep), cage_true.verts.to(dev), cams, backend=backend)
@@ -157,7 +157,9 @@ def main() -> None:
     spec = resolve_image_or_text_target(images, target_camera_json=cam_files, config=cfg)
     _sync()
     t0 = time.perf_counter()
-    fit = run_silhouette_fit(splats, spec, cfg, device=dev, progress=True, title="known cage deformation")
+    fit = run_silhouette_fit(
+        splats, spec, cfg, device=dev, progress=True, title="known cage deformation", seed=args.seed
+    )
     _sync()
     times["fit_total"] = time.perf_counter() - t0
     times["fit_steps"] = fit.report.seconds

@@ -10,7 +10,9 @@ Layout of `<output_dir>/<experiment_name>/<method_name>/<timestamp>/`:
     <extra files>                       e.g. cage_source.obj, cage_deformed.obj, previews
 
 The directory is assembled in a hidden temporary folder and renamed into place, so a failure leaves
-no run directory behind; the source run is only read. nerfstudio is imported inside `write_run`.
+no run directory behind; the source run is only read. A run made from a source run edits its
+config.yml at the YAML node level and never imports nerfstudio; only a run made from a PLY (no
+source config) builds nerfstudio's stock splatfacto config.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from cagegs_ns.io.checkpoint import (
     load_splatfacto_checkpoint,
     write_splatfacto_checkpoint,
 )
+from cagegs_ns.ns.config_io import compose_config, edit_output_config, model_sh_degree
 from cagegs_ns.types import Splats
 
 METHOD_NAMES = ("cagegs", "splatfacto")
@@ -113,16 +116,6 @@ def _is_within(path: Path, folder: Path) -> bool:
         return False
 
 
-def _model_config_cls(method_name: str) -> type:
-    if method_name == "cagegs":
-        from cagegs_ns.ns.method import CageGSModelConfig
-
-        return CageGSModelConfig
-    from nerfstudio.models.splatfacto import SplatfactoModelConfig
-
-    return SplatfactoModelConfig
-
-
 def write_run(
     source_config: str | os.PathLike | None,
     output_dir: str | os.PathLike,
@@ -196,33 +189,29 @@ def write_run(
             f"output run directory {run_dir} already exists; choose another timestamp or experiment name"
         )
 
-    from cagegs_ns.ns.config_io import dump_config, load_trainer_config, make_output_config
-
+    model_fields: dict[str, Any] = {}
+    if method_name == "cagegs":
+        if interpolation is not None:
+            model_fields["interpolation"] = float(interpolation)
+        if rotate_sh is not None:
+            model_fields["rotate_sh"] = bool(rotate_sh)
     ckpt_path: Path | None = None
     if source_config is not None:
-        src_cfg = load_trainer_config(source_config)
+        source_text = source_config.read_text(encoding="utf-8")
+        model_sh = model_sh_degree(compose_config(source_text))
         if source_ckpt is None:
             ckpt_path = find_latest_checkpoint(source_config)
             source_ckpt, _, _ = load_splatfacto_checkpoint(ckpt_path)
     else:
-        from cagegs_ns.ns.config_io import stock_splatfacto_config
+        from cagegs_ns.ns.config_io import dump_config, stock_splatfacto_config
 
-        src_cfg = stock_splatfacto_config(run_dir / "data", splats.sh_degree)
+        source_text = dump_config(stock_splatfacto_config(run_dir / "data", splats.sh_degree))
+        model_sh = splats.sh_degree
         if source_ckpt is None:
             source_ckpt = fresh_checkpoint(splats, step=0)
-    cfg = make_output_config(
-        src_cfg,
-        Path(output_dir).absolute(),
-        experiment_name,
-        method_name,
-        timestamp,
-        _model_config_cls(method_name),
+    config_text = edit_output_config(
+        source_text, Path(output_dir).absolute(), experiment_name, method_name, timestamp, model_fields
     )
-    if interpolation is not None and hasattr(cfg.pipeline.model, "interpolation"):
-        cfg.pipeline.model.interpolation = float(interpolation)
-    if rotate_sh is not None and hasattr(cfg.pipeline.model, "rotate_sh"):
-        cfg.pipeline.model.rotate_sh = bool(rotate_sh)
-    model_sh = int(cfg.pipeline.model.sh_degree)
     if model_sh != splats.sh_degree:
         raise ValueError(
             f"splats have SH degree {splats.sh_degree} but the source model config has sh_degree={model_sh}"
@@ -238,7 +227,7 @@ def write_run(
             extra_buffers,
             drop_prefixes=STALE_BUFFER_PREFIXES,
         )
-        (tmp / "config.yml").write_text(dump_config(cfg), encoding="utf-8")
+        (tmp / "config.yml").write_text(config_text, encoding="utf-8")
         if src_run is not None and (src_run / "dataparser_transforms.json").is_file():
             (tmp / "dataparser_transforms.json").write_bytes(
                 (src_run / "dataparser_transforms.json").read_bytes()
