@@ -317,7 +317,7 @@ def cmd_render(args) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cagegs_ns.io.checkpoint import eval_setup_any_run
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     box = json.loads(Path(args.box).read_text())
     obb = OrientedBox.from_flags(box["center"], box["rotation"], box["scale"])
