@@ -201,7 +201,7 @@ def test_example_deforms_the_chair_and_leaves_the_clutter(example_cli):
     chair = torch.from_numpy(scene.object_mask)
     assert (after.means[chair] - before.means[chair]).norm(dim=1).median() > 1e-3
     report = json.loads((dfm / "deform_report.json").read_text())
-    assert report["settings"]["outside"] == "keep"
+    assert report["settings"]["deform"]["outside"] == "keep"
     assert report["settings"]["learn"]["num_steps"] == 12
 
 
