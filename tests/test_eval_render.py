@@ -277,7 +277,7 @@ def test_renderer_texture_orientation_occlusion_and_refinement(renderer):
 
 
 def _fidelity():
-    spec = importlib.util.spec_from_file_location("fidelity", REPO / "scripts" / "gpu" / "fidelity.py")
+    spec = importlib.util.spec_from_file_location("fidelity", REPO / "benchmarks" / "gpu" / "fidelity.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -347,7 +347,7 @@ def test_fidelity_cages_map_and_metrics(example_run, tmp_path):
     _, wsum = mean_value_coordinates_chunked(torch.from_numpy(mesh_verts), cs.verts, cs.faces)
     assert (wsum > 0).all()  # the whole mesh lies inside the source cage
     # the known map: identity for neutral parameters; the MVC map reproduces an affine cage map
-    assert torch.allclose(fid.known_map(cs.verts, stretch=1.0, bend=0.0, taper=0.0), cs.verts)
+    assert torch.allclose(fid.known_cage_map(cs.verts, stretch=1.0, bend=0.0, taper=0.0), cs.verts)
     a = torch.tensor([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]], dtype=torch.float64)
     affine = type(cs)(cs.verts @ a.T + 0.3, cs.faces)
     assert np.allclose(fid.mvc_map(mesh_verts, cs, affine), mesh_verts @ a.numpy().T + 0.3, atol=1e-10)
@@ -364,20 +364,113 @@ def test_fidelity_cages_map_and_metrics(example_run, tmp_path):
         worse["psnr_object"] == pytest.approx(10 * math.log10(1 / 0.005))
         and worse["psnr"] > worse["psnr_object"]
     )
+    row = {"label": "ours", **worse}
     results = {
-        "mesh": str(obj), "device": "cpu", "train_iterations": 10, "train_views": 4, "size": 16, "test_views": 2,
-        "mesh_faces": 3, "background": "black", "cage_map": {"stretch": 1.3, "bend": 0.3, "taper": 0.25},
-        "lpips_unavailable": "no weights",
-        "rows": [{"label": "ours", **worse, "chamfer": 1e-4}, {"label": "ceiling", **same, "chamfer": None}],
+        "device": "cpu", "background": "black", "lpips_unavailable": "no weights",
+        "objects": [{
+            "name": "quad", "mesh": str(obj), "test_views": 2, "size": 16,
+            "source": {"description": "stand-in"}, "ceiling": same,
+            "deformations": {"mild": {"rows": [row]}},
+        }],
     }  # fmt: skip
     md = fid.write_markdown(results, tmp_path / "r.md")
-    assert "| ours | 29.03 | 23.01 |" in md and "| ceiling | inf |" in md and "LPIPS: no weights" in md
+    assert f"| mild | ours | {worse['psnr_object']:.2f} | {worse['ssim_object']:.4f} | 29.03 |" in md
+    assert "PSNR inf dB" in md and "LPIPS: no weights" in md
     fid.comparison_png(
         tmp_path / "r.png", list(fid.composite(gt, (0, 0, 0))), [("ours", pred.numpy())], [0, 1]
     )
     assert (tmp_path / "r.png").stat().st_size > 1000
     if not torch.cuda.is_available():
         with pytest.raises(CageGSError, match="needs a CUDA GPU"):
-            fid.main(
-                ["evaluate", "--data", str(tmp_path), "--cages", str(tmp_path), "--ceiling", str(example_run)]
-            )
+            fid.main(["evaluate", "--data", str(tmp_path / "data"), "--ceiling", str(example_run),
+                      "--out", str(tmp_path / "out")])  # fmt: skip
+
+
+def test_fidelity_known_maps():
+    """Neutral parameters give the identity; each map does what its docstring says."""
+    fid = _fidelity()
+    from cagegs_ns.cage.template import icosphere
+
+    v = icosphere(162).verts * torch.tensor([2.0, 0.8, 0.6], dtype=torch.float64) + 0.3
+    assert torch.allclose(fid.twist_map(v, stretch=1.0, twist_deg=0.0), v)
+    assert torch.allclose(fid.hinge_map(v, angle_deg=0.0), v)
+    assert torch.allclose(fid.squash_map(v, low=1.0, high=1.0, widen=1.0), v)
+    c = 0.5 * (v.amin(0) + v.amax(0))
+    t = fid.twist_map(v, stretch=2.0, twist_deg=60.0)
+    # stretch doubles the length; the twist keeps each vertex's distance from the axis
+    assert torch.allclose(t[:, 0] - c[0], 2 * (v[:, 0] - c[0]))
+    assert torch.allclose((t[:, 1:] - c[1:]).norm(dim=1), (v[:, 1:] - c[1:]).norm(dim=1))
+    # the twist angle grows linearly along the length: the two ends turn by ±30 degrees
+    off = (v[:, 1:] - c[1:]).norm(dim=1) > 1e-3
+    d0, d1 = v[off][:, 1:] - c[1:], t[off][:, 1:] - c[1:]
+    ang = torch.atan2(d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0], (d0 * d1).sum(1))
+    xhat = (v[off, 0] - c[0]) / 2.0  # the largest half-extent is 2
+    assert torch.allclose(ang, math.radians(60.0) * xhat / 2.0, atol=1e-9)
+    h = fid.hinge_map(v, angle_deg=90.0)
+    left = v[:, 0] <= c[0]
+    assert torch.allclose(h[left], v[left])  # the half before the hinge stays
+    right = ~left
+    assert torch.allclose(
+        torch.cdist(h[right], h[right]), torch.cdist(v[right], v[right]), atol=1e-6
+    )  # rigid
+    sq = fid.squash_map(v, low=0.4, high=1.0, widen=1.5)
+    assert torch.allclose(sq[:, 0], v[:, 0])
+    lo_end = v[:, 0] == v[:, 0].min()
+    assert torch.allclose(sq[lo_end, 1] - c[1], 0.4 * (v[lo_end, 1] - c[1]))
+
+
+def test_fidelity_split_keeps_the_second_moment():
+    from cagegs_ns.ops.covariance import quat_to_rotmat
+    from cagegs_ns.types import Cage, Splats
+
+    fid = _fidelity()
+    from cagegs_ns.cage.template import icosphere
+
+    cage = icosphere(42)
+    cage = Cage(cage.verts.double() * 2.0, cage.faces)
+    stretched = Cage(cage.verts * torch.tensor([3.0, 1.0, 1.0], dtype=torch.float64), cage.faces)
+    n = 5
+    g = torch.Generator().manual_seed(0)
+    sp = Splats(
+        means=torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.4,
+        quats=torch.nn.functional.normalize(torch.randn(n, 4, generator=g, dtype=torch.float64), dim=-1),
+        scales=torch.log(torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.05 + 0.01),
+        opacities=torch.zeros(n, 1, dtype=torch.float64),
+        features_dc=torch.zeros(n, 3, dtype=torch.float64),
+        features_rest=torch.zeros(n, 15, 3, dtype=torch.float64),
+    )
+    out, num = fid.split_stretched(sp, cage, stretched, ratio=1.5)
+    assert num == n and out.num == 2 * n  # the affine x3 stretch exceeds 1.5 along some axis of each
+    a, b = out.index(torch.arange(0, n)), out.index(torch.arange(n, 2 * n))
+    assert torch.allclose(0.5 * (a.means + b.means), sp.means)
+
+    def cov(s):
+        r = quat_to_rotmat(torch.nn.functional.normalize(s.quats, dim=-1))
+        return r @ torch.diag_embed(torch.exp(2 * s.scales)) @ r.transpose(1, 2)
+
+    d = (a.means - sp.means)[..., None]
+    mixture = 0.5 * (cov(a) + cov(b)) + d @ d.transpose(1, 2)
+    assert torch.allclose(mixture, cov(sp), atol=1e-12)
+    same, zero = fid.split_stretched(sp, cage, cage, ratio=1.5)
+    assert zero == 0 and same.num == n
+
+
+def test_fidelity_reference_splats_render_where_the_mesh_is(renderer):
+    """The CPU rasteriser (splatfacto's camera conventions) puts a mesh's surface splats on the mesh."""
+    fid = _fidelity()
+    mesh = fid.procedural_box(res=8)
+    cams = fid.eval_cameras([mesh], 2, 40.0, 40)
+    gt = renderer.render(mesh, cams)
+    rgb, acc = fid.render_splats(fid.mesh_splats(mesh, 4000), cams, (0.0, 0.0, 0.0), torch.device("cpu"))
+    cover = torch.from_numpy(gt[..., 3] > 0.5)
+    assert float((acc > 0.5)[cover].float().mean()) > 0.95
+    ys, xs = torch.meshgrid(torch.arange(40.0), torch.arange(40.0), indexing="ij")
+    for a, b in zip(torch.from_numpy(gt[..., 3]), acc, strict=True):  # same silhouette centroid
+        ca = torch.stack([(a * xs).sum(), (a * ys).sum()]) / a.sum()
+        cb = torch.stack([(b * xs).sum(), (b * ys).sum()]) / b.sum()
+        assert (ca - cb).abs().max() < 0.3, (ca, cb)
+    m = fid.image_metrics(rgb, acc, gt, (0.0, 0.0, 0.0))
+    assert m["psnr"] > 18 and 0 < m["ssim_object"] < 1
+    assert fid.masked_ssim(rgb, rgb, cover).min() == pytest.approx(1.0)
+    tex = fid.pattern_texture(64, cells=4)
+    assert tex.shape == (64, 64, 4) and len(np.unique(tex[..., :3].reshape(-1, 3), axis=0)) > 8

@@ -1,7 +1,7 @@
 """GPU check of image targets: recover a KNOWN cage deformation of a splatfacto run from silhouettes.
 
 1. Fit the 42-vertex template around the run's opaque Gaussian centres (C) and deform it by a
-   smooth known map (stretch along the up axis, a bend, a taper; as scripts/gpu/known_target.py)
+   smooth known map (stretch along the up axis, a bend, a taper; as benchmarks/gpu/known_target.py)
    into C*.
 2. Render the target silhouettes of the source deformed by C* with gsplat from 2-3 training
    cameras of the run (nerfstudio dataparser; orbit cameras if the dataset is not there), and
@@ -13,7 +13,7 @@
    Gaussian centres, timings, and an agreement check of the gsplat and pure-torch renderers
    (alpha and gradient w.r.t. the cage). The fit's report PNG is written beside the JSON.
 
-Usage: python scripts/gpu/silhouette.py CONFIG.yml OUT.json [--cameras 0 40 80] [--up z] [--steps 300]
+Usage: python benchmarks/gpu/silhouette.py CONFIG.yml OUT.json [--cameras 0 40 80] [--up z] [--steps 300]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ a smooth known map (stretch along the up axis, a bend and a taper), and maps the
 with mean value coordinates. Writes ``known_source_cage.obj``, ``known_deformed_cage.obj`` and the
 target point cloud ``known_target.npy`` into OUT_DIR.
 
-Usage: python scripts/gpu/known_target.py CONFIG.yml OUT_DIR [--up z] [--stretch 1.35]
+Usage: python benchmarks/gpu/known_target.py CONFIG.yml OUT_DIR [--up z] [--stretch 1.35]
 """
 
 from __future__ import annotations

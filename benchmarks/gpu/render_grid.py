@@ -1,8 +1,8 @@
 """Render runs with their own model (gsplat on CUDA) from the same training cameras into a grid.
 
 Usage:
-    python scripts/gpu/render_grid.py OUT.png --cams 0 17 42 --run "source=A/config.yml" --run "ours=B/config.yml"
-    python scripts/gpu/render_grid.py STRIP.png --cams 17 --run "ours=B/config.yml" --lambdas 0 0.25 0.5 0.75 1
+    python benchmarks/gpu/render_grid.py OUT.png --cams 0 17 42 --run "source=A/config.yml" --run "ours=B/config.yml"
+    python benchmarks/gpu/render_grid.py STRIP.png --cams 17 --run "ours=B/config.yml" --lambdas 0 0.25 0.5 0.75 1
 
 Columns are runs (or, with --lambdas, the slider values of the one cagegs run, set through the model's
 ``set_interpolation`` as the viewer slider does); rows are cameras.
