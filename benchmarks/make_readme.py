@@ -241,16 +241,28 @@ def _slider(d: dict[str, Any]) -> Table:
 
 
 def _fidelity(d: dict[str, Any]) -> Table:
-    rows = [
-        [r["label"], r["psnr"], r["psnr_object"], r["ssim"], r.get("lpips"), r["chamfer"]] for r in d["rows"]
-    ]
-    out = [
-        f"{d['train_views']} unlit renders ({d['size']}×{d['size']}) of a textured mesh ({d['mesh_faces']:,} "
-        f"faces), splatfacto trained {d['train_iterations']} steps on them; one MVC cage map applied to the "
-        f"splat and to the mesh; {d['test_views']} held-out cameras, {d['background']} background.",
-        "",
-    ]
-    return out + _table(["", "PSNR ↑", "PSNR (object) ↑", "SSIM ↑", "LPIPS ↓", "Chamfer ↓"], rows)
+    out: Table = []
+    for o in d["objects"]:
+        src, c = o["source"], o["ceiling"]
+        out += [
+            f"**{o['name']}**: {src['description']}, trained on {o['train_views']} unlit renders "
+            f"({o['train_size']}²) of the mesh; {o['test_views']} held-out views, {d['background']} background. "
+            f"Ceiling (undeformed splat vs undeformed mesh): PSNR {c['psnr_object']:.2f} dB, SSIM "
+            f"{c['ssim_object']:.4f} in the object mask.",
+            "",
+        ]
+        rows = [
+            [name, r["label"], r["psnr_object"], r["ssim_object"], r["psnr"], r.get("lpips")]
+            for name, dfm in o["deformations"].items()
+            for r in dfm["rows"]
+        ]
+        out += _table(
+            ["deformation", "method", "PSNR (object) ↑", "SSIM (object) ↑", "PSNR ↑", "LPIPS ↓"], rows
+        )
+        out.append("")
+    if d.get("lpips_unavailable"):
+        out.append(f"LPIPS: {d['lpips_unavailable']}")
+    return out
 
 
 def _silhouette(d: dict[str, Any]) -> Table:
@@ -367,7 +379,11 @@ IMAGES = [
     ),
     ("grid_learned.png", "Learned cages on the same scene (`--source-filter density --outside keep`)."),
     ("lambda_strip.png", "The viewer's λ slider, driven as the viewer does (−0.25 … 1.25)."),
-    ("fidelity_cuda.png", "The texture-fidelity benchmark's renders."),
+    (
+        "fidelity_truck_sharp.png",
+        "Texture fidelity: the milk truck bent sharply, each method against the mesh.",
+    ),
+    ("fidelity_box_strong.png", "Texture fidelity: the textured box stretched 2× and twisted."),
     ("silhouette_cuda.png", "The silhouette fit."),
 ]
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -900,8 +901,22 @@ def evaluate(args: argparse.Namespace) -> dict:
     }
 
 
-def write_results(objects: list[dict], out_json: Path, command: str, background: str) -> dict:
-    """The self-describing results file (machine, GPU, command, per-object results) and its Markdown."""
+def portable(text: str, places: dict[str, str]) -> str:
+    """``text`` with each absolute folder of ``places`` (path -> name) written as its name, and the
+    repository's own folder dropped, so that result files name no machine's folders."""
+    for path, name in sorted(places.items(), key=lambda kv: -len(kv[0])):
+        text = text.replace(path.rstrip("/") + "/", name + "/").replace(path.rstrip("/"), name)
+    return text
+
+
+def write_results(
+    objects: list[dict], out_json: Path, command: str, background: str, places: dict[str, str] | None = None
+) -> dict:
+    """The self-describing results file (machine, GPU, command, per-object results) and its Markdown.
+
+    Args:
+        places: absolute folders to write by name in the files (see :func:`portable`).
+    """
     sys.path.insert(0, str(REPO / "benchmarks"))
     from _machine import machine_info
 
@@ -919,6 +934,9 @@ def write_results(objects: list[dict], out_json: Path, command: str, background:
         ),
         "objects": objects,
     }
+    places = {str(REPO): ".", os.environ.get("TORCH_HOME", str(Path.home() / ".cache/torch")): "TORCH_HOME",
+              **(places or {})}  # fmt: skip
+    results = json.loads(portable(json.dumps(results), places))
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(results, indent=1))
     write_markdown(results, out_json.with_suffix(".md"))
@@ -979,7 +997,9 @@ def main(argv: list[str] | None = None) -> None:
         one.data, one.name = data, None
         one.ceiling = args.ceiling[i] if args.ceiling else None
         objects.append(evaluate(one))
-        results = write_results(objects, out_json, command, args.background)  # after each object
+        places = {str(Path(x).resolve().parent): "WORK_DIR" for x in args.data}
+        places[str(args.out.resolve())] = "OUT_DIR"
+        results = write_results(objects, out_json, command, args.background, places)  # after each object
     print(out_json.with_suffix(".md").read_text())
     print(f"wrote {out_json} ({len(results['objects'])} objects)")
 
