@@ -261,6 +261,10 @@ def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, cap
     ]  # fmt: skip
     assert tyro.cli(EvalCommand, args=[*base, "--output-json", str(tmp_path / "a.json")]).main() == 0
     assert "scoring" in capsys.readouterr().err
+    from cagegs_ns.cli.evaluate import _rows
+
+    rows = dict(_rows(json.loads((tmp_path / "a.json").read_text())))
+    assert "scored Gaussians (in the run's box)" in rows
     chair = json.loads((tmp_path / "a.json").read_text())["chamfer"]
     scene = make_procedural_scene(n=N_SMALL, seed=0)
     crop = json.loads((dfm / "deform_report.json").read_text())["settings"]["crop_box"]

@@ -558,6 +558,8 @@ def _fmt(v: Any) -> str:
 def _rows(results: dict[str, Any]) -> list[tuple[str, str]]:
     rows = [("Gaussians", _fmt(results["num_gaussians"]))]
     cham = results.get("chamfer")
+    if cham and cham.get("selection"):
+        rows.append(("scored Gaussians (in the run's box)", _fmt(cham["selection"]["count"])))
     if cham:
         rows.append(("Chamfer (deformed → target)", _fmt(cham["deformed"])))
         if "source" in cham:
