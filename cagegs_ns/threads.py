@@ -34,6 +34,7 @@ _CGROUP = Path("/sys/fs/cgroup")
 
 _AUTO: dict[str, int] = {}
 """While the count in effect was chosen by ``configure_threads(None)``: its usable CPUs (``cpus``)."""
+_LAST: list[ThreadChoice] = []
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,13 @@ def configure_threads(threads: int | None = None) -> int:
     _AUTO.clear()
     if threads is None and choice.busy is not None:
         _AUTO["cpus"] = choice.cpus
+    _LAST[:] = [choice]
     return torch.get_num_threads()
+
+
+def current_choice() -> ThreadChoice | None:
+    """The choice the last :func:`configure_threads` call applied (for a job's report), or None."""
+    return _LAST[0] if _LAST else None
 
 
 def adapt_threads() -> int:

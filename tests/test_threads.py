@@ -161,3 +161,11 @@ def test_adapt_revises_only_a_chosen_count(monkeypatch, no_env, restore_threads)
     others["now"] = 4.0
     assert T.adapt_threads() == 2
     assert torch.get_num_threads() == 2
+
+
+def test_current_choice_is_the_applied_one(monkeypatch, no_env, restore_threads):
+    _mock_machine(monkeypatch, cpus=2, busy=1.5)
+    T.configure_threads(None)
+    assert T.current_choice().threads == 1 and "1.5" in T.current_choice().reason
+    T.configure_threads(2)
+    assert T.current_choice().threads == 2 and T.current_choice().busy is None
