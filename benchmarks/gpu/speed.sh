@@ -13,7 +13,7 @@
 #   3. bench_cold_start.py: a fresh process phase by phase (CUDA context, kernel load, template fit,
 #      first MVC, network, optimiser, first steps, graph capture, first deformation; cold_start.json);
 #   4. bench_paper.py: the paper's settings against ours at 200k, fresh process each (paper.json).
-# --small runs 20k / 50k Gaussians with short learning, to check the script on a CPU first.
+# --small runs 10k / 20k Gaussians with short learning, to check the script on a CPU first.
 # Inputs and outputs of the runs go to a temporary folder (WORK, removed at the end); OUT_DIR gets
 # the JSON files and speed_log.txt only.
 set -uo pipefail
@@ -34,7 +34,7 @@ WORK=${WORK:-$(mktemp -d /tmp/cagegs_speed_XXXXXX)}
 LOG=$OUT_DIR/speed_log.txt
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 if [ "$SMALL" = 1 ]; then
-  SIZES="20000 50000"; N=20000
+  SIZES="10000 20000"; N=10000
   EXTRA="--learn.num-steps 30 --learn.refine-steps 10"
   COLD_STEPS="--steps 30 --refine-steps 10"
 else
