@@ -267,7 +267,7 @@ def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, cap
     assert "scored Gaussians (in the run's box)" in rows
     chair = json.loads((tmp_path / "a.json").read_text())["chamfer"]
     scene = make_procedural_scene(n=N_SMALL, seed=0)
-    crop = json.loads((dfm / "deform_report.json").read_text())["settings"]["crop_box"]
+    crop = json.loads((dfm / "deform_report.json").read_text())["settings"]["selection"]["crop_box"]
     x = scene.splats.means.double().numpy()
     in_box = ((x >= np.array(crop[:3])) & (x <= np.array(crop[3:]))).all(1)
     assert chair["selection"]["count"] == int(in_box.sum()) and not in_box[~scene.object_mask].any()

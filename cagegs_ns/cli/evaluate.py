@@ -181,15 +181,46 @@ class TargetFrame:
         }
 
 
+def recorded_frame(report: Optional[dict[str, Any]]) -> tuple[dict[str, Any], Optional[float]]:
+    """The target frame a run recorded in its deform_report.json, as ``{source_up, target_up,
+    target_yaw, target_transform}`` (only what it recorded), and the yaw --target-yaw auto picked."""
+    if not report:
+        return {}, None
+    target = report.get("target") or {}
+    chosen = (target.get("yaw_search") or {}).get("chosen_deg")
+    frame = target.get("frame")
+    if isinstance(frame, dict):
+        rec = {
+            "target_up": frame.get("up"),
+            "target_yaw": "auto" if chosen is not None else frame.get("yaw_deg", 0.0),
+            "target_transform": frame.get("transform"),
+        }
+        if frame.get("source_up") is not None:
+            rec["source_up"] = frame["source_up"]
+        return rec, chosen
+    settings = report.get("settings") or {}  # reports with flat settings
+    keys = ("source_up", "target_up", "target_yaw", "target_transform")
+    return {k: settings[k] for k in keys if k in settings}, chosen
+
+
+def _setting(settings: dict[str, Any], key: str) -> Any:
+    """A recorded setting, at the top of the report's settings or in one of its groups."""
+    if key in settings:
+        return settings[key]
+    for group in settings.values():
+        if isinstance(group, dict) and key in group:
+            return group[key]
+    return None
+
+
 def resolve_target_frame(cmd: EvalCommand, report: Optional[dict[str, Any]]) -> TargetFrame:
     """The target frame: each flag given, else what the run's deform_report.json recorded (ns-cage-deform's
     --target-up, --target-yaw and the yaw auto picked, --target-transform, --source-up), else the
     default."""
     rec: dict[str, Any] = {}
     chosen = None
-    if cmd.run_frame and report is not None:
-        rec = report.get("settings") or {}
-        chosen = ((report.get("target") or {}).get("yaw_search") or {}).get("chosen_deg")
+    if cmd.run_frame:
+        rec, chosen = recorded_frame(report)
     origin: dict[str, str] = {}
 
     def pick(name: str, flag: Any, key: str, default: Any) -> Any:
@@ -227,10 +258,10 @@ def recorded_box(report: Optional[dict[str, Any]]) -> Optional[tuple[str, Any]]:
     """The selection box a run was deformed with, from its deform_report.json: ("obb", (center,
     rotation, scale)) for --obb-*, ("crop_box", (min xyz, max xyz)) for --crop-box, or None."""
     settings = (report or {}).get("settings") or {}
-    obb = [settings.get(k) for k in ("obb_center", "obb_rotation", "obb_scale")]
+    obb = [_setting(settings, k) for k in ("obb_center", "obb_rotation", "obb_scale")]
     if all(v is not None for v in obb):
         return "obb", tuple(tuple(float(x) for x in v) for v in obb)
-    crop = settings.get("crop_box")
+    crop = _setting(settings, "crop_box")
     if crop is not None and len(crop) == 6:
         return "crop_box", (tuple(float(x) for x in crop[:3]), tuple(float(x) for x in crop[3:]))
     return None
