@@ -78,7 +78,7 @@ def main() -> None:
     t = lap("inputs_not_a_job_cost", t)
     kernel = native.available(args.device)
     t = lap("native_kernel_load_or_build", t)
-    cfg = CageLearnConfig(device=args.device)
+    cfg = CageLearnConfig()
     if args.steps is not None:
         cfg = replace(cfg, num_steps=args.steps)
     if args.refine_steps is not None:

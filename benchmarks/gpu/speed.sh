@@ -8,8 +8,8 @@
 #   1. bench_cli.py: the real command in a fresh process at 200k and 1M Gaussians (--load-ply and
 #      --load-config, the run written), interpreter + imports + each stage + the write, with an
 #      import-time profile (cli.json);
-#   2. bench_e2e.py: the same 200k job twice in one process through the library API (warm and
-#      cold totals, e2e_warm.json);
+#   2. bench_warm.py: the same 200k job (the run written) three times in one process through the
+#      library API (cold, then warm; warm.json);
 #   3. bench_cold_start.py: a fresh process phase by phase (CUDA context, kernel load, template fit,
 #      first MVC, network, optimiser, first steps, graph capture, first deformation; cold_start.json);
 #   4. bench_paper.py: the paper's settings against ours at 200k, fresh process each (paper.json).
@@ -58,12 +58,11 @@ step cli $PY benchmarks/bench_cli.py --device "$DEVICE" --n $SIZES --cases ply c
   --extra "$EXTRA" --work-dir "$WORK/cli" --out "$OUT_DIR/cli.json"
 CONFIG=$(cat "$WORK/cli/config_$N.txt" 2>/dev/null || true)
 if [ -n "$CONFIG" ]; then
-  E2E_N=""; [ "$SMALL" = 1 ] || E2E_N="--n $N"  # small: the run only (the learning default is long on a CPU)
   # shellcheck disable=SC2086
-  step e2e_warm $PY benchmarks/bench_e2e.py --device "$DEVICE" --config "$CONFIG" $E2E_N \
-    --target "$WORK/cli/target.obj" --out "$OUT_DIR/e2e_warm.json"
+  step warm $PY benchmarks/bench_warm.py --device "$DEVICE" --config "$CONFIG" --target "$WORK/cli/target.obj" \
+    $COLD_STEPS --out "$OUT_DIR/warm.json"
 else
-  echo "== e2e_warm skipped: no run was made by the cli step" | tee -a "$LOG"; FAILED="$FAILED e2e_warm"
+  echo "== warm skipped: no run was made by the cli step" | tee -a "$LOG"; FAILED="$FAILED warm"
 fi
 # shellcheck disable=SC2086
 step cold_start $PY benchmarks/bench_cold_start.py --device "$DEVICE" --n $N $COLD_STEPS \
