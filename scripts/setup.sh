@@ -16,10 +16,23 @@ if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
   fi
 fi
 
+# Headless Chromium for the viewer's browser test (Playwright drives the system browser).
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" != 0 ] && SUDO="sudo"
+    { $SUDO apt-get update -q >/dev/null 2>&1 && $SUDO apt-get install -y -q chromium >/dev/null; } ||
+      echo "warning: could not install chromium; the browser test of the viewer will be skipped" >&2
+  else
+    echo "warning: chromium not found and apt-get unavailable; the browser test of the viewer will be skipped" >&2
+  fi
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # nerfstudio pins most of the stack; numpy must stay < 2 for it.
 "$VENV/bin/python" -m pip install -q -e ".[dev]"
+# Playwright for Python (in the dev extra): it drives the system Chromium, no browser download.
+"$VENV/bin/python" -m pip install -q "playwright>=1.40"
 echo "set-up done: $VENV"

@@ -134,7 +134,29 @@ def state_summary(model: Any) -> Dict[str, Any]:
         "fold_verts": list(editor.fold_verts) if editor is not None else [],
         "selection": list(editor.session.selection) if editor is not None else [],
         "updates": int(model._updates.applied),
+        "editing": bool(model.edit_checkbox.value),
+        "cages_shown": bool(model._cage_nodes),
+        "cameras": _client_cameras(model),
     }
+
+
+def _client_cameras(model: Any) -> List[Dict[str, Any]]:
+    """The browser clients' cameras (scene frame, OpenCV convention; fov vertical, radians)."""
+    server = model._viser_server()
+    if server is None:
+        return []
+    out = []
+    for client in server.get_clients().values():
+        cam = client.camera
+        out.append(
+            {
+                "position": [float(c) for c in cam.position],
+                "wxyz": [float(c) for c in cam.wxyz],
+                "fov": float(cam.fov),
+                "aspect": float(cam.aspect),
+            }
+        )
+    return out
 
 
 def write_state_file(path: Path, model: Any) -> None:

@@ -623,6 +623,7 @@ class CageGSModel(SplatfactoModel):
 
     def _on_show_cages(self, element: ViewerCheckbox) -> None:
         self._draw_cages()
+        self._after_update()
 
     def _draw_cages(self) -> None:
         """Add / update / remove the cage wireframes in the viewer's scene (no-op without a viewer).
