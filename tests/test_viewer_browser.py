@@ -32,7 +32,8 @@ sync_api = pytest.importorskip("playwright.sync_api")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 BIN = Path(sys.executable).parent
 SCALE = 10.0  # nerfstudio's VISER_NERFSTUDIO_SCALE_RATIO
-HANDLE_SIZE = 0.03
+HANDLE_SIZE = 0.02
+GIZMO_SIZE = 0.15  # cagegs_ns.ns.model.GIZMO_SIZE
 
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="system Chromium not installed (apt-get install chromium)"
@@ -273,13 +274,27 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
     assert _diff(s_edit, s_selected) > 0.0002  # the selected handle is yellow, the gizmo is shown
     before = np.asarray(state["deformed_verts"])
     means_before = state["means_sum"]
-    # the gizmo's x arrow: from the pivot along +x, length 8 handle radii (scene units)
+    # the gizmo: an arrow per axis from the pivot; grab the one whose tip is clearest of other handles
     src = buffers["cage_source_verts"].double()
-    gizmo = 8 * HANDLE_SIZE * float((src.amax(0) - src.amin(0)).norm())
+    diag = float((src.amax(0) - src.amin(0)).norm())
+    gizmo, radius = GIZMO_SIZE * diag, HANDLE_SIZE * diag
     p0 = np.array(_project(cam, before[k], width, height)[:2])
-    p1 = np.array(_project(cam, before[k] + [gizmo, 0, 0], width, height)[:2])
-    direction = (p1 - p0) / max(np.linalg.norm(p1 - p0), 1e-6)
-    grab = p0 + 0.85 * (p1 - p0)
+    best = None
+    for axis in range(3):
+        tip = before[k] + 0.85 * gizmo * np.eye(3)[axis]
+        end = np.array(_project(cam, before[k] + gizmo * np.eye(3)[axis], width, height)[:2])
+        grab = np.array(_project(cam, tip, width, height)[:2])
+        if np.linalg.norm(end - p0) < 40:
+            continue
+        clear = min(
+            np.linalg.norm(grab - np.array(pix[j][:2])) - 0.5 * height / math.tan(0.5 * cam["fov"]) * radius * SCALE
+            / max(pix[j][2], 1e-6)
+            for j in range(len(verts)) if j != k and pix[j][2] > 0
+        )  # fmt: skip
+        if best is None or clear > best[0]:
+            best = (clear, axis, grab, (end - p0) / np.linalg.norm(end - p0))
+    assert best is not None, "no gizmo arrow long enough on screen"
+    _, axis, grab, direction = best
     page.mouse.move(box["x"] + grab[0], box["y"] + grab[1])
     page.mouse.down()
     for step in range(1, 11):
@@ -295,7 +310,8 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
     state = _read_state(state_file)
     after = np.asarray(state["deformed_verts"])
     delta = after[k] - before[k]
-    assert delta[0] > 0 and abs(delta[1]) < 1e-6 and abs(delta[2]) < 1e-6, delta  # along the x arrow
+    off_axis = np.delete(delta, axis)
+    assert delta[axis] > 0 and np.abs(off_axis).max() < 1e-6, (axis, delta)  # along the dragged arrow
     others = np.delete(np.arange(len(after)), k)
     np.testing.assert_allclose(after[others], before[others], atol=1e-6)
     assert state["means_sum"] != pytest.approx(means_before, abs=1e-6)

@@ -65,6 +65,8 @@ SAVE_CAGE_NAME = "Save cage (OBJ)"
 ALLOW_FOLDS_NAME = "Write even if folded"
 STATUS_NAME = "Edit status"
 SELECTION_BOX_PREFIX = "cage_obb_"
+GIZMO_SIZE = 0.15
+"""Length of the transform gizmo's arrows, as a fraction of the source cage's diagonal."""
 CPU_NOTE = (
     "**Rendering needs a CUDA GPU** (gsplat): on this machine the viewer shows the Gaussian centres as "
     "points. The cages, the λ slider, cage editing and *Write run* work."
@@ -530,7 +532,9 @@ class CageGSModel(SplatfactoModel):
         if not session.selection:
             self._scene.remove_gizmo()
             return
-        self._scene.place_gizmo(session.pivot(), 8 * self._handle_radius())
+        verts = self.cage_source_verts.detach()
+        size = GIZMO_SIZE * float((verts.amax(0) - verts.amin(0)).norm())
+        self._scene.place_gizmo(session.pivot(), size)
 
     def _on_edit_toggle(self, element: ViewerCheckbox) -> None:
         if bool(element.value):
