@@ -1,12 +1,15 @@
 """Wall clock of the real ``ns-cage-deform`` command in a fresh process, start to exit.
 
-Inputs are made once (not timed): the package's procedural splat of N Gaussians as a 3DGS .ply
-(``--load-ply ... --output-ply ...``) and/or as a stock splatfacto run (``--load-config ...``, the
+The command runs as its console script does (import the entry point, call it), under
+``python -c`` so that it can note when the interpreter was up and the imports done; ``python -c
+pass`` and a bare import in fresh processes are kept as ``baselines``. Inputs are made once (not
+timed): the package's procedural splat of N Gaussians as a 3DGS .ply (``--load-ply ...
+--output-ply ...``) and/or as a stock splatfacto run (``--load-config ...``, the
 new run written), and the procedural target mesh. Each case then runs the console command in a
 fresh process and is broken into:
 
-- ``interpreter_s``: ``python -c pass`` in a fresh process;
-- ``imports_s``: ``import`` of the command's module in a fresh process, less the interpreter;
+- ``interpreter_s``: from launch until the interpreter runs the entry-point script;
+- ``imports_s``: the import of the command's module (torch, tyro, the package);
 - the command's own stage timings (the ``timings`` line it prints; ``write`` / ``write_ply`` is the
   write);
 - ``other_s``: the rest of the wall clock (argument parsing, imports done inside stages that the
@@ -60,6 +63,32 @@ def child_env(threads: int | None) -> dict:
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
     return env
+
+
+LAUNCHER = """import sys, time
+t0 = time.time()
+from cagegs_ns.cli.deform import entrypoint
+sys.stderr.write(f"\\nBENCH_CLI_START {t0!r} {time.time()!r}\\n")
+sys.stderr.flush()
+sys.argv[0] = "ns-cage-deform"
+sys.exit(entrypoint())
+"""
+"""What the ``ns-cage-deform`` console script runs (import the entry point, call it), plus a line
+with the times at which the interpreter reached it and the imports were done."""
+
+
+def launched(cmd: list[str]) -> list[str]:
+    """``cmd`` (a console-script command line) as the same call under :data:`LAUNCHER`."""
+    return [sys.executable, "-c", LAUNCHER, *cmd[1:]]
+
+
+def start_times(stderr: str, launch: float) -> tuple[float | None, float | None]:
+    """Interpreter start-up and import seconds of a :data:`LAUNCHER` run begun at ``launch``."""
+    for line in stderr.splitlines():
+        if line.startswith("BENCH_CLI_START "):
+            t0, t1 = (float(v) for v in line.split()[1:3])
+            return t0 - launch, t1 - t0
+    return None, None
 
 
 def timed(cmd: list[str], env: dict, timeout: float) -> tuple[float, subprocess.CompletedProcess]:
@@ -168,20 +197,23 @@ def run_case(cmd: list[str], env: dict, base: dict, timeout: float, importtime: 
     runs_dir = next((cmd[i + 1] for i, a in enumerate(cmd) if a == "--output-dir"), None)
     _clear(runs_dir, out_ply)
     load = load_now()
-    wall, res = timed(cmd, env, timeout)
+    launch = time.time()
+    wall, res = timed(launched(cmd), env, timeout)
+    interpreter, imports = start_times(res.stderr, launch)
     stages, stage_total = parse_timings(res.stdout + res.stderr)
     row = {
         "command": shlex.join(cmd),
+        "run_as": "the console script's entry point under python -c (same call), timed from launch",
         "wall_s": wall,
         "load_average_before": load,
         "load_average_after": load_now(),
-        "interpreter_s": base["interpreter_s"],
-        "imports_s": base["imports_s"],
+        "interpreter_s": interpreter if interpreter is not None else base["interpreter_s"],
+        "imports_s": imports if imports is not None else base["imports_s"],
         "stages_s": stages,
         "stages_total_s": stage_total,
         "write_s": sum(v for k, v in stages.items() if k.startswith("write")),
     }
-    row["other_s"] = wall - base["interpreter_s"] - base["imports_s"] - (stage_total or 0.0)
+    row["other_s"] = wall - row["interpreter_s"] - row["imports_s"] - (stage_total or 0.0)
     if importtime:
         _clear(runs_dir, out_ply)
         # the console script is a Python file: run it by this interpreter with -X importtime
