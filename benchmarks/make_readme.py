@@ -252,17 +252,46 @@ def _fidelity(d: dict[str, Any]) -> Table:
             "",
         ]
         rows = [
-            [name, r["label"], r["psnr_object"], r["ssim_object"], r["psnr"], r.get("lpips")]
+            [
+                name,
+                r["label"],
+                r["psnr_object"],
+                r["ssim_object"],
+                r.get("psnr_union"),
+                r["psnr"],
+                r.get("lpips"),
+            ]
             for name, dfm in o["deformations"].items()
             for r in dfm["rows"]
         ]
         out += _table(
-            ["deformation", "method", "PSNR (object) ↑", "SSIM (object) ↑", "PSNR ↑", "LPIPS ↓"], rows
+            [
+                "deformation",
+                "method",
+                "PSNR (object) ↑",
+                "SSIM (object) ↑",
+                "PSNR (union) ↑",
+                "PSNR ↑",
+                "LPIPS ↓",
+            ],
+            rows,
         )
         out.append("")
     if d.get("lpips_unavailable"):
         out.append(f"LPIPS: {d['lpips_unavailable']}")
     return out
+
+
+def _sampled_jacobian(d: dict[str, Any]) -> Table:
+    e = d["relative_error"]
+    return [
+        f"{d['mesh']}, {d['deformation']} ({d['description']}): {d['points']:,} surface points, "
+        f"{d['samples']:,} of them sampled; relative error ‖J_sampled − J‖_F / ‖J‖_F.",
+        "",
+    ] + _table(
+        ["median", "p90", "p99", "max", "fraction > 0.1"],
+        [[e["p50"], e["p90"], e["p99"], e["max"], e["fraction_above_0.1"]]],
+    )
 
 
 def _silhouette(d: dict[str, Any]) -> Table:
@@ -364,6 +393,13 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         _fidelity,
     ),
     (
+        "sampled_jacobian_*.json",
+        "Sampled Jacobian against the exact one",
+        "`benchmarks/sampled_jacobian_map.py`: the paper's nearest-sample Jacobian compared with the exact "
+        "one over a mesh's surface, under one of the fidelity benchmark's cage maps.",
+        _sampled_jacobian,
+    ),
+    (
         "silhouette_*.json",
         "Silhouette fit",
         "`benchmarks/gpu/silhouette.py`: three target silhouettes rendered under a known cage map, fitted by "
@@ -384,6 +420,10 @@ IMAGES = [
         "Texture fidelity: the milk truck bent sharply, each method against the mesh.",
     ),
     ("fidelity_box_strong.png", "Texture fidelity: the textured box stretched 2× and twisted."),
+    (
+        "sampled_jacobian_truck_sharp.png",
+        "Where the sampled Jacobian departs from the exact one (sharp bend).",
+    ),
     ("silhouette_cuda.png", "The silhouette fit."),
 ]
 

@@ -360,10 +360,10 @@ def test_fidelity_cages_map_and_metrics(example_run, tmp_path):
     assert same["psnr"] == math.inf and same["ssim"] == pytest.approx(1.0) and same["lpips"] is None
     pred[:, 4:8, 4:12] += 0.1
     worse = fid.image_metrics(pred, acc, gt, (0.0, 0.0, 0.0))
-    assert (
-        worse["psnr_object"] == pytest.approx(10 * math.log10(1 / 0.005))
-        and worse["psnr"] > worse["psnr_object"]
-    )
+    # object mask: the mesh's 8x8 pixels grown by 3 px (14x14); union: the 8x8 covered pixels
+    assert worse["psnr_object"] == pytest.approx(10 * math.log10(196 / 0.32))
+    assert worse["psnr_union"] == pytest.approx(10 * math.log10(1 / 0.005))
+    assert worse["psnr"] > worse["psnr_object"]
     row = {"label": "ours", **worse}
     results = {
         "device": "cpu", "background": "black", "lpips_unavailable": "no weights",
@@ -374,7 +374,7 @@ def test_fidelity_cages_map_and_metrics(example_run, tmp_path):
         }],
     }  # fmt: skip
     md = fid.write_markdown(results, tmp_path / "r.md")
-    assert f"| mild | ours | {worse['psnr_object']:.2f} | {worse['ssim_object']:.4f} | 29.03 |" in md
+    assert f"| mild | ours | {worse['psnr_object']:.2f} | {worse['ssim_object']:.4f} | 23.01 | 29.03 |" in md
     assert "PSNR inf dB" in md and "LPIPS: no weights" in md
     fid.comparison_png(
         tmp_path / "r.png", list(fid.composite(gt, (0, 0, 0))), [("ours", pred.numpy())], [0, 1]
@@ -453,6 +453,9 @@ def test_fidelity_split_keeps_the_second_moment():
     assert torch.allclose(mixture, cov(sp), atol=1e-12)
     same, zero = fid.split_stretched(sp, cage, cage, ratio=1.5)
     assert zero == 0 and same.num == n
+    far = sp.replace(means=sp.means + 10.0 * (torch.arange(n)[:, None] == 0))  # the first one far away
+    kept, dropped = fid.drop_outside(far, cage)
+    assert dropped == 1 and kept.num == n - 1 and torch.equal(kept.means, sp.means[1:])
 
 
 def test_fidelity_reference_splats_render_where_the_mesh_is(renderer):

@@ -10,7 +10,7 @@
 #   e2e       the lego scene end to end: train, deform, render grids (e2e.sh)  ~6 min
 #   speed     benchmarks/gpu/speed.sh          (when present)
 #   edit      benchmarks/gpu/edit.sh           (when present)
-#   scene     benchmarks/gpu/scene_capture.sh  (when present)
+#   scene     benchmarks/gpu/scene_capture.sh  (when present; on DATA_DIR/multiview/fruit_mattress)
 # Needs nerfstudio, gsplat (and for fidelity moderngl with an EGL driver) installed; the data
 # folder DATA_DIR (default: data) holds meshes/ and multiview/ as the phases' scripts describe.
 set -uo pipefail
@@ -32,8 +32,10 @@ run_phase() {  # name command...
   local rc=$?
   echo "$name $rc $(( $(date +%s) - t ))" | tee -a "$OUT/phases.txt"
 }
-optional() {  # name script: runs the script when it exists
-  if [ -f "$2" ]; then run_phase "$1" bash "$2" "$OUT/$1"; else echo "$1: $2 not present, skipped" | tee -a "$OUT/phases.txt"; fi
+optional() {  # name script [args...]: runs "script OUT_DIR/name args..." when the script exists
+  local name=$1 script=$2
+  shift 2
+  if [ -f "$script" ]; then run_phase "$name" bash "$script" "$OUT/$name" "$@"; else echo "$name: $script not present, skipped" | tee -a "$OUT/phases.txt"; fi
 }
 for p in "${PHASES[@]}"; do
   case $p in
@@ -42,7 +44,7 @@ for p in "${PHASES[@]}"; do
     e2e) run_phase e2e bash $G/e2e.sh "$OUT/e2e" ;;
     speed) optional speed $G/speed.sh ;;
     edit) optional edit $G/edit.sh ;;
-    scene) optional scene $G/scene_capture.sh ;;
+    scene) optional scene $G/scene_capture.sh "${DATA_DIR:-data}/multiview/fruit_mattress" ;;
     *) echo "unknown phase $p (known: tests fidelity e2e speed edit scene)" | tee -a "$OUT/phases.txt" ;;
   esac
 done

@@ -64,6 +64,9 @@ BENCH_FILE = "bench.json"
 TRAIN_OFFSET, TEST_OFFSET = 0.5, 0.0
 """Orbit offsets of the training and held-out views (disjoint, interleaved spirals)."""
 PROCEDURAL = "procedural:"
+OBJECT_MASK_GROW = 3
+"""Pixels by which the mesh's coverage is grown into the object mask (counts splats spilling over
+its edges, not floaters elsewhere)."""
 CAGE_VERTS = 162
 """Vertices of the icosphere cage (its faces are small enough for a hinge to bend sharply)."""
 SH_C0 = 0.28209479177387814
@@ -564,9 +567,27 @@ def eval_cameras(meshes: list[TexturedMesh], num: int, fov: float, size: int) ->
     )
 
 
-def object_mask(gt_rgba: np.ndarray, acc: torch.Tensor) -> torch.Tensor:
+def object_mask(gt_rgba: np.ndarray, grow: int = OBJECT_MASK_GROW) -> torch.Tensor:
+    """[C, H, W] bool: pixels the mesh covers (alpha > 0.01), grown by ``grow`` pixels."""
+    m = torch.from_numpy(gt_rgba[..., 3] > 0.01).float()[:, None]
+    if grow > 0:
+        m = torch.nn.functional.max_pool2d(m, 2 * grow + 1, stride=1, padding=grow)
+    return m[:, 0] > 0.5
+
+
+def union_mask(gt_rgba: np.ndarray, acc: torch.Tensor) -> torch.Tensor:
     """[C, H, W] bool: pixels the mesh covers or the splat covers (opacity > 0.01)."""
     return torch.from_numpy(gt_rgba[..., 3] > 0.01) | (acc > 0.01)
+
+
+def drop_outside(splats: Splats, cage: Cage) -> tuple[Splats, int]:
+    """The Gaussians whose centres lie inside the cage (MVC weight sum > 0), and how many were dropped:
+    floaters far from the object, which no deformation method is meant to place."""
+    from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
+
+    _, wsum = mean_value_coordinates_chunked(splats.means.double(), cage.verts, cage.faces)
+    keep = wsum > 0
+    return splats.index(keep.nonzero()[:, 0]), int((~keep).sum())
 
 
 def masked_ssim(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -589,7 +610,8 @@ def image_metrics(
     background: tuple[float, float, float],
     lpips=None,
 ) -> dict:
-    """PSNR and SSIM over the image and in the object mask (:func:`object_mask`), LPIPS; means over views.
+    """PSNR and SSIM over the image, in the object mask (:func:`object_mask`) and in the union of mesh
+    and splat coverage (:func:`union_mask`), LPIPS; means over views.
 
     Args:
         pred: [C, H, W, 3] renders in [0, 1], composited on ``background``.
@@ -602,13 +624,15 @@ def image_metrics(
 
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     gt = torch.from_numpy(composite(gt_rgba, background)).float().to(dev)
-    mask = object_mask(gt_rgba, acc).to(dev)
+    mask = object_mask(gt_rgba).to(dev)
+    union = union_mask(gt_rgba, acc).to(dev)
     pred = pred.to(dev)
     p = psnr(pred, gt)
     po = psnr(pred, gt, mask=mask)
     return {
         "psnr": float(p.mean()),
         "psnr_object": float(po.mean()),
+        "psnr_union": float(psnr(pred, gt, mask=union).mean()),
         "ssim": float(ssim(pred, gt).mean()),
         "ssim_object": float(masked_ssim(pred, gt, mask).mean()),
         "lpips": float(lpips(pred, gt).mean()) if lpips is not None else None,
@@ -642,14 +666,14 @@ def write_markdown(results: dict, path: Path) -> str:
             f"undeformed mesh): PSNR {obj['ceiling']['psnr_object']:.2f} dB, SSIM "
             f"{obj['ceiling']['ssim_object']:.4f} in the object mask.",
             "",
-            "| deformation | method | PSNR (object) ↑ | SSIM (object) ↑ | PSNR ↑ | LPIPS ↓ |",
-            "|---|---|---:|---:|---:|---:|",
+            "| deformation | method | PSNR (object) ↑ | SSIM (object) ↑ | PSNR (union) ↑ | PSNR ↑ | LPIPS ↓ |",
+            "|---|---|---:|---:|---:|---:|---:|",
         ]
         for dname, dres in obj["deformations"].items():
             for row in dres["rows"]:
                 lines.append(
                     f"| {dname} | {row['label']} | {row['psnr_object']:.2f} | {row['ssim_object']:.4f} | "
-                    f"{row['psnr']:.2f} | {f(row['lpips'], '.4f')} |"
+                    f"{f(row.get('psnr_union'), '.2f')} | {row['psnr']:.2f} | {f(row['lpips'], '.4f')} |"
                 )
         lines.append("")
     if results.get("lpips_unavailable"):
@@ -792,6 +816,10 @@ def evaluate(args: argparse.Namespace) -> dict:
     splats, source = _load_source(args, mesh)
     axis, up = _axes_of(mesh)
     cage_s = fit_template_around(splats, torch.from_numpy(mesh.all_verts()), margin=0.1)
+    if not args.keep_outside:
+        splats, dropped = drop_outside(splats, cage_s)
+        source["dropped_outside_cage"] = dropped
+        source["description"] += f" ({dropped:,} outside the cage dropped)"
     size = args.size or int(meta["size"])
     renderer = MeshRenderer(ssaa=int(meta.get("ssaa", 2)))
     ok, why = lpips_status()
@@ -928,7 +956,10 @@ def write_results(
         "machine": machine_info(dev),
         "command": command,
         "background": background,
-        "metrics": "PSNR and SSIM in the object mask (pixels the mesh or the splat covers), mean over views",
+        "metrics": (
+            f"PSNR and SSIM in the object mask (pixels the mesh covers, grown by {OBJECT_MASK_GROW} px; "
+            "psnr_union: pixels the mesh or the splat covers), mean over views"
+        ),
         "lpips_unavailable": next(
             (o["lpips_unavailable"] for o in objects if o.get("lpips_unavailable")), None
         ),
@@ -971,6 +1002,8 @@ def main(argv: list[str] | None = None) -> None:
     e.add_argument("--deformations", nargs="+", default=list(DEFORMATIONS), choices=list(DEFORMATIONS))
     e.add_argument("--methods", nargs="+", default=[*METHODS, "split"], choices=[*METHODS, "split"])
     e.add_argument("--split-ratio", type=float, default=1.5)
+    e.add_argument("--keep-outside", action="store_true", help="keep Gaussians outside the cage (floaters)")
+    e.add_argument("--name", action="append", default=[], help="object name, one per --data")
     e.add_argument("--test-views", type=int, default=24)
     e.add_argument("--size", type=int, default=None, help="eval image size (default: the dataset's)")
     e.add_argument("--background", default="black", choices=["white", "black"])
@@ -994,7 +1027,7 @@ def main(argv: list[str] | None = None) -> None:
     objects = []
     for i, data in enumerate(args.data):
         one = argparse.Namespace(**vars(args))
-        one.data, one.name = data, None
+        one.data, one.name = data, (args.name[i] if i < len(args.name) else None)
         one.ceiling = args.ceiling[i] if args.ceiling else None
         objects.append(evaluate(one))
         places = {str(Path(x).resolve().parent): "WORK_DIR" for x in args.data}

@@ -77,7 +77,7 @@ say "trained"
 args=()
 for name in "${names[@]}"; do
   cfg=$W/runs/$name/splatfacto/src/config.yml
-  ls "$W/runs/$name/splatfacto/src/nerfstudio_models/"step-*.ckpt > /dev/null 2>&1 && args+=(--data "$W/data_$name" --ceiling "$cfg")
+  ls "$W/runs/$name/splatfacto/src/nerfstudio_models/"step-*.ckpt > /dev/null 2>&1 && args+=(--data "$W/data_$name" --ceiling "$cfg" --name "$name")
 done
 [ ${#args[@]} -gt 0 ] || { say "no trained run: stopping"; exit 1; }
 # shellcheck disable=SC2086
