@@ -6,9 +6,11 @@ Stages, in order (each a function that takes only what it needs and returns a ty
    beyond headers, nothing is written);
 2. :func:`resolve_target` — the target shape, the image targets, or the manual cage pair;
 3. :func:`load_source` — the source Gaussians (a splatfacto run or a 3DGS .ply);
-4. :func:`select` — which source samples shape the cage (crop box, density filter);
+4. :func:`select` — which source samples shape the cage (crop box, density filter), or, with an
+   oriented box, which Gaussians are the object in its scene (:mod:`cagegs_ns.select`);
 5. the cage: :func:`learn_cage` | :func:`manual_cage` | :func:`silhouette_cage`;
-6. :func:`deform` — every Gaussian through the cage (:func:`cagegs_ns.ops.deform.deform_splats`);
+6. :func:`deform` — every Gaussian through the cage (:func:`cagegs_ns.ops.deform.deform_splats`),
+   or only the object's (:func:`cagegs_ns.select.deform_scene`);
 7. :func:`write` — the new nerfstudio run and/or the .ply, with cages and the report.
 
 The report (``deform_report.json``) is assembled from the stage results by :func:`run`. Nothing
@@ -35,6 +37,7 @@ from cagegs_ns.cage.learn import CageLearnConfig, LearnedCages, learn_cages
 from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
 from cagegs_ns.ops.deform import DeformField, DeformSettings, deform_splats, interpolate_cage
+from cagegs_ns.select import SelectionSettings
 from cagegs_ns.threads import configure_threads
 from cagegs_ns.types import Cage, Splats
 
@@ -111,6 +114,33 @@ class Selection:
     """xmin ymin zmin xmax ymax zmax: learn the cage from the Gaussians inside this box only."""
     source_filter: Literal["none", "density"] = "none"
     """density: leave scattered Gaussians (floaters, background) out of the cage; none: use every sample."""
+    obb_center: Optional[Tuple[float, float, float]] = None
+    """Oriented box around one object of a scene, as ns-export's --obb-*: only it is deformed."""
+    obb_rotation: Optional[Tuple[float, float, float]] = None
+    """Roll, pitch, yaw of the oriented box in radians."""
+    obb_scale: Optional[Tuple[float, float, float]] = None
+    """Full edge lengths of the oriented box."""
+    scene: Annotated[SelectionSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=SelectionSettings)
+    """With an oriented box: the support under the object, its base, the fades at the box and support."""
+
+    def box(self):
+        """The oriented box of ``obb_*`` (a :class:`cagegs_ns.select.OrientedBox`), None without one.
+
+        Raises:
+            CageGSError: only some of the three given, invalid values, or a crop box as well.
+        """
+        from cagegs_ns.select import OrientedBox
+
+        given = (self.obb_center, self.obb_rotation, self.obb_scale)
+        if all(v is None for v in given):
+            return None
+        if any(v is None for v in given):
+            raise CageGSError(
+                "an oriented box needs all three of --obb-center, --obb-rotation and --obb-scale"
+            )
+        if self.crop_box is not None:
+            raise CageGSError("give either --crop-box or an oriented box (--obb-*), not both")
+        return OrientedBox.from_flags(self.obb_center, self.obb_rotation, self.obb_scale)
 
 
 @dataclass
@@ -281,6 +311,8 @@ class SelectionResult:
     points: torch.Tensor
     report: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    scene: Any = None
+    """With an oriented box: the object in its scene (a :class:`cagegs_ns.select.Selection`)."""
 
 
 @dataclass
@@ -487,6 +519,7 @@ def plan(job: Job) -> Plan:
     box = job.selection.crop_box
     if box is not None and not all(a < b for a, b in zip(box[:3], box[3:], strict=True)):
         raise CageGSError(f"--crop-box needs xmin ymin zmin xmax ymax zmax with min < max, got {box}")
+    job.selection.box()  # checks the oriented box's flags
     if job.runtime.threads is not None and job.runtime.threads < 1:
         raise CageGSError(f"--threads must be at least 1, got {job.runtime.threads}")
     device = pick_device(job.runtime.device)
@@ -702,6 +735,9 @@ def select(
     """
     from cagegs_ns.targets import sample_source_points
 
+    obb = selection.box()
+    if obb is not None:
+        return select_object_in_scene(splats, selection, obb, seed=seed)
     box = selection.crop_box
     crop = None if box is None else (tuple(box[:3]), tuple(box[3:]))
     points = sample_source_points(splats, selection.num_samples, crop_box=crop, seed=seed)
@@ -709,6 +745,63 @@ def select(
         return SelectionResult(points)
     points, note, info = _filter_sparse_samples(points, selection.source_filter)
     return SelectionResult(points, {"source_density": info}, [note] if note else [])
+
+
+def select_object_in_scene(
+    splats: Splats, selection: Selection, box: Any, *, seed: int = 0
+) -> SelectionResult:
+    """The object in an oriented box: support plane, object Gaussians, and the dense core of the
+    object's samples (:func:`cagegs_ns.select.select_object`; scattered Gaussians in the box never
+    shape the cage or its base)."""
+    from cagegs_ns.select import object_samples, select_object
+
+    scene = select_object(splats.means, splats.opacities, box, selection.scene, seed=seed)
+    points = object_samples(splats, scene, selection.num_samples, seed=seed)
+    points, note, info = _filter_sparse_samples(points, "density")
+    r = scene.report
+    where = (
+        "no support plane"
+        if scene.plane is None
+        else f"support plane along the box's {scene.plane.axis} axis ({r['support']:,} Gaussians on it stay)"
+    )
+    CONSOLE.print(
+        f"[bold]selection[/bold] {r['in_box']:,} of {r['num_gaussians']:,} Gaussians in the box, "
+        f"{r['object']:,} of them the object; {where}; the {r['untouched_outside_box']:,} outside stay as they are"
+    )
+    notes = list(scene.warnings) + ([note] if note else [])
+    return SelectionResult(points, {"source_density": info, "selection": dict(r)}, notes, scene)
+
+
+def learn_cage_in_scene(
+    selection: SelectionResult,
+    target_points: torch.Tensor,
+    config: CageLearnConfig,
+    *,
+    to_source_up: str | None = None,
+    **kwargs: Any,
+) -> CageResult:
+    """:func:`learn_cage` in the object's frame (y along the support's normal, so a y-up target
+    stands on the support), the cages brought back to the model's frame.
+
+    Args:
+        selection: from :func:`select_object_in_scene`.
+        target_points: [Q, 3] target samples from :func:`resolve_target`.
+        config: learning settings.
+        to_source_up: the up axis :func:`resolve_target` turned the target to (None: it left the
+            target y-up); the target is turned back to y-up first.
+        kwargs: the other arguments of :func:`learn_cage` (not ``source_up``).
+    """
+    from cagegs_ns.targets import up_rotation
+
+    frame = selection.scene.frame
+    if to_source_up is not None:
+        target_points = (
+            target_points @ torch.as_tensor(up_rotation(to_source_up), dtype=target_points.dtype).T
+        )
+    cages = learn_cage(frame.to_local(selection.points), target_points, config, source_up="y", **kwargs)
+    cages.cage_src = Cage(frame.to_world(cages.cage_src.verts.cpu()), cages.cage_src.faces.cpu())
+    cages.cage_dst = Cage(frame.to_world(cages.cage_dst.verts.cpu()), cages.cage_dst.faces.cpu())
+    return cages
 
 
 def learn_cage(
@@ -883,6 +976,65 @@ def deform(
     return DeformResult(out.to("cpu"), field_, settings, stats, notes)
 
 
+def deform_in_scene(
+    splats: Splats,
+    selection: SelectionResult,
+    cages: CageResult,
+    settings: DeformSettings,
+    scene_settings: SelectionSettings,
+    *,
+    device: torch.device | str = "cpu",
+    seed: int = 0,
+) -> tuple[DeformResult, dict[str, Any]]:
+    """Only the object's Gaussians through the cage (:func:`cagegs_ns.select.deform_scene`), after
+    the deformed cage is placed on the support (:func:`cagegs_ns.select.place_cages`, which updates
+    ``cages.cage_dst``). Returns the result and the report's ``selection`` additions."""
+    from cagegs_ns.select import deform_scene, lowest_point_report, place_cages
+
+    scene = selection.scene
+    cages.cage_dst, base = place_cages(
+        scene, selection.points, cages.cage_src, cages.cage_dst, scene_settings
+    )
+    if base["pinned"]:
+        CONSOLE.print(
+            f"[bold]base[/bold] kept on the support: the deformed object moved by {base['shift_along_up']:.4g} "
+            "along the support's normal (--base free leaves it where the cage put it)"
+        )
+    dev = torch.device(device)
+    out = deform_scene(
+        splats.to(dev),
+        scene,
+        cages.cage_src.to(dev),
+        cages.cage_dst.to(dev),
+        settings,
+        scene_settings,
+        seed=seed,
+    )
+    stats = dict(out.stats)
+    added = {"base": base, "fades": stats.pop("fade_widths")}
+    added.update(lowest_point_report(splats.means, out.splats.means.cpu(), scene))
+    moving = scene.moving.to(dev)
+    field_ = DeformField(out.deformed_means, out.jacobian, moving, torch.ones_like(moving), dict(stats))
+    notes: list[str] = []
+    n_out = stats["object_outside_source_cage"]
+    if n_out:
+        verb = "kept as they are" if settings.outside == "keep" else "deformed by extrapolation"
+        notes.append(
+            f"{n_out:,} of the object's {stats['num_deformed']:,} Gaussians lie outside the source cage ({verb}; --outside)"
+        )
+    if stats.get("det_nonpositive", 0):
+        notes.append(
+            f"{stats['det_nonpositive']:,} Gaussians have det J <= 0: the deformed cage folds over itself "
+            "there (inverted cage)"
+        )
+    if stats.get("nonfinite_inputs", 0):
+        notes.append(
+            f"{stats['nonfinite_inputs']:,} Gaussians had NaN/inf parameters in the source and were left untouched"
+        )
+    stats["num_outside"] = n_out
+    return DeformResult(out.splats.to("cpu"), field_, settings, stats, notes), added
+
+
 def report_files(
     cages: CageResult,
     lam: float,
@@ -925,11 +1077,13 @@ def write(
     *,
     files: dict[str, bytes | str] | None = None,
     report: dict[str, Any] | None = None,
+    selection_box: Any = None,
 ) -> WriteResult:
     """Writes the new run (a splatfacto source) and/or the .ply, with the files and the report.
 
     The cagegs viewer buffers (:func:`cagegs_ns.types.viewer_buffers`) go into the run's checkpoint
-    for ``method="cagegs"``. With a .ply source the cages are written beside the .ply as
+    for ``method="cagegs"``, with the oriented box ``selection_box`` (if any) as the
+    ``cage_obb_*`` buffers. With a .ply source the cages are written beside the .ply as
     ``<stem>.cage_source.obj`` etc.
     """
     from cagegs_ns.io.atomic import atomic_write_text
@@ -952,6 +1106,7 @@ def write(
                 cages.cage_dst,
                 settings.interpolation,
                 position_only=settings.covariance == "keep",
+                selection_box=None if selection_box is None else _box_buffers(selection_box),
             )
         written.config_path = write_run(
             source_config=source.config,
@@ -982,6 +1137,12 @@ def write(
 # ---------------------------------------------------------------------------------------------
 # the whole job
 # ---------------------------------------------------------------------------------------------
+
+
+def _box_buffers(box: Any) -> dict[str, torch.Tensor]:
+    from cagegs_ns.select import buffers_of
+
+    return buffers_of(box)
 
 
 def run(job: Job) -> Outcome:
@@ -1031,7 +1192,8 @@ def run(job: Job) -> Outcome:
     )
 
     selection = None
-    if target.kind == "shape" or job.selection.crop_box is not None:
+    box = job.selection.box()
+    if target.kind == "shape" or job.selection.crop_box is not None or box is not None:
         with timer("select"):
             selection = select(splats, job.selection, seed=seed, density_check=target.kind == "shape")
         notes += selection.notes
@@ -1054,17 +1216,26 @@ def run(job: Job) -> Outcome:
                 seed=seed,
             )
         else:
-            cages = learn_cage(
-                selection.points,
-                target.shape.points,
-                job.learn,
+            common = dict(
                 yaw_auto=job.target.yaw == "auto",
-                source_up=job.source.up,
                 seed=seed,
                 keep_target_scale=job.output.keep_target_scale,
                 device=device,
                 progress=job.runtime.progress,
             )
+            if selection.scene is None:
+                cages = learn_cage(
+                    selection.points, target.shape.points, job.learn, source_up=job.source.up, **common
+                )
+            else:
+                turned = job.target.up is not None and job.source.up not in (None, "y", "+y")
+                cages = learn_cage_in_scene(
+                    selection,
+                    target.shape.points,
+                    job.learn,
+                    to_source_up=job.source.up if turned else None,
+                    **common,
+                )
     notes += cages.notes
     for key, value in cages.report.items():
         if key == "yaw_search":
@@ -1075,7 +1246,13 @@ def run(job: Job) -> Outcome:
         report["target"]["frame"]["yaw_deg"] = cages.report["yaw_search"]["chosen_deg"]
 
     with timer("deform"):
-        result = deform(splats, cages.cage_src, cages.cage_dst, job.deform, device=device, seed=seed)
+        if selection is not None and selection.scene is not None:
+            result, added = deform_in_scene(
+                splats, selection, cages, job.deform, job.selection.scene, device=device, seed=seed
+            )
+            report["selection"].update(added)
+        else:
+            result = deform(splats, cages.cage_src, cages.cage_dst, job.deform, device=device, seed=seed)
     notes += result.notes
     report["deformation"] = jsonable(result.stats)
     report["outside_source_cage"] = result.field.num_outside
@@ -1088,14 +1265,20 @@ def run(job: Job) -> Outcome:
         files = report_files(
             cages,
             job.deform.interpolation,
-            source_points=None if selection is None else selection.points,
+            source_points=None
+            if selection is None
+            else selection.points
+            if selection.scene is None
+            else selection.scene.frame.to_local(selection.points),  # the learning frame
             report_png=job.output.report_png and target.kind != "manual",
             title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
         )
         files.update(target.files)
     report["timings"] = dict(timer.seconds)
     with timer("write"):
-        written = write(job.output, location, source, result, cages, files=files, report=report)
+        written = write(
+            job.output, location, source, result, cages, files=files, report=report, selection_box=box
+        )
     timings = dict(timer.seconds)
     total = sum(timings.values())
     CONSOLE.print(

@@ -512,8 +512,7 @@ class SelectionSettings:
     """auto: find the plane the object stands on in the box (floor, table, mattress) and keep it and
     everything under it in place; none: every Gaussian in the box belongs to the object."""
     support_up: Literal["auto", "x", "y", "z", "-x", "-y", "-z"] = "auto"
-    """The box axis the support's normal follows (auto: the axis whose lowest planar layer holds the
-    most Gaussians)."""
+    """The box axis the support's normal follows (auto: the axis with the densest support layer)."""
     base: Literal["pin", "free"] = "pin"
     """pin: translate the deformed object along the support's normal so its lowest point stays on
     the support; free: leave the cage's placement as learned (the object may float or sink)."""
@@ -988,7 +987,13 @@ class SceneDeformation:
 
 
 def deform_scene(
-    splats, selection: Selection, cage_src, cage_dst, deform_settings, settings: SelectionSettings
+    splats,
+    selection: Selection,
+    cage_src,
+    cage_dst,
+    deform_settings,
+    settings: SelectionSettings,
+    seed: int = 0,
 ):
     """Deform only the object's Gaussians of a scene, faded to zero at its support and box faces.
 
@@ -999,12 +1004,11 @@ def deform_scene(
         deform_settings: ``cagegs_ns.ops.deform.DeformSettings`` (its ``outside`` policy applies to
             object Gaussians outside the source cage; ``interpolation`` is λ).
         settings: the selection's bands.
+        seed: seed of the sampled Jacobian scheme.
 
     Returns:
         :class:`SceneDeformation`.
     """
-    from dataclasses import replace as _replace
-
     from cagegs_ns.ops.covariance import det3
     from cagegs_ns.ops.deform import DeformField, apply_deformation, compute_deformation
 
@@ -1012,7 +1016,9 @@ def deform_scene(
     moving = selection.moving.to(device)
     idx = torch.nonzero(moving).squeeze(1)
     sub = splats.index(idx)
-    field_ = compute_deformation(sub.means, cage_src.to(device), cage_dst.to(device), deform_settings)
+    field_ = compute_deformation(
+        sub.means, cage_src.to(device), cage_dst.to(device), deform_settings, seed=seed
+    )
     widths = fade_widths(sub.means, field_.deformed_means - sub.means.double(), selection, settings)
     raw_ok = det3(field_.jacobian) > 0
     for _ in range(12):
@@ -1022,7 +1028,7 @@ def deform_scene(
         if not bool(folded.any()) or not _widen_bands(widths, sub.means[folded], selection):
             break
     blended = DeformField(mu, jac, field_.inside, field_.finite, dict(field_.stats))
-    out_sub, stats = apply_deformation(sub, blended, deform_settings.interpolation, _replace(deform_settings))
+    out_sub, stats = apply_deformation(sub, blended, deform_settings.interpolation, deform_settings)
     out = scatter_splats(splats, moving, out_sub)
     n = splats.num
     all_mu = splats.means.detach().to(torch.float64).clone()

@@ -25,9 +25,10 @@ from typing_extensions import Annotated
 from cagegs_ns.cage.learn import CageLearnConfig
 from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
-from cagegs_ns.job import Job, run
+from cagegs_ns.job import Job, Selection, run
 from cagegs_ns.ops.deform import DeformSettings
 from cagegs_ns.presets import preset_names
+from cagegs_ns.select import SelectionSettings
 
 _PRESET_METAVAR = "{" + ",".join(preset_names()) + "}"
 
@@ -87,12 +88,21 @@ class _BriefDeform(_DeformFlags):
 
 
 @dataclass
+class _BriefSelection(Selection):
+    """Which Gaussians shape the cage (the settings of an oriented box's scene: --help-all)."""
+
+    scene: tyro.conf.Suppress[SelectionSettings] = field(default_factory=SelectionSettings)
+
+
+@dataclass
 class _BriefHelp(DeformCommand):
     """Deform a trained splatfacto model onto a target shape with a learned (or given) cage and
     write a new nerfstudio run (the source run is never modified). Expert settings of cage
-    learning (--learn.*) and of image targets (--silhouette.*): ns-cage-deform --help-all."""
+    learning (--learn.*), of image targets (--silhouette.*) and of an object's scene (--support,
+    --base, ...): ns-cage-deform --help-all."""
 
     deform: Annotated[_BriefDeform, tyro.conf.OmitArgPrefixes] = field(default_factory=_BriefDeform)
+    selection: Annotated[_BriefSelection, tyro.conf.OmitArgPrefixes] = field(default_factory=_BriefSelection)
     learn: tyro.conf.Suppress[CageLearnConfig] = field(default_factory=CageLearnConfig)
     silhouette: tyro.conf.Suppress[SilhouetteFitConfig] = field(default_factory=SilhouetteFitConfig)
 
