@@ -13,7 +13,8 @@
 # Settings (environment): MESHES ("name=mesh-file-or-procedural:box ..."; default: the Cesium milk
 # truck of DATA_DIR and the procedural box), DATA_DIR (folder with meshes/car/khronos_CesiumMilkTruck.glb,
 # default data), WORK_DIR (datasets and runs, default /tmp/cagegs_fidelity), VIEWS (150), SIZE (512),
-# ITERS (15000), TRAIN_SECONDS (no limit), TEST_VIEWS (24), EVAL_ARGS (more evaluate options).
+# ITERS (15000), TRAIN_SECONDS (3600; set it: a finished ns-train may not exit by itself), TEST_VIEWS
+# (24), EVAL_ARGS (more evaluate options).
 set -uo pipefail
 [ $# -ge 1 ] || { echo "usage: $0 OUT_DIR" >&2; exit 2; }
 cd "$(dirname "$0")/../.."
@@ -36,9 +37,8 @@ done
 say "datasets"
 
 train() {  # name: trains on $W/data_name into $W/runs/name/splatfacto/src
-  local name=$1 t=$(date +%s) lim=()
-  [ -n "${TRAIN_SECONDS:-}" ] && lim=(timeout --signal=INT "$TRAIN_SECONDS")
-  "${lim[@]}" ns-train splatfacto --output-dir "$W/runs" --experiment-name "$name" --timestamp src \
+  local name=$1 t=$(date +%s)
+  timeout "${TRAIN_SECONDS:-3600}" ns-train splatfacto --output-dir "$W/runs" --experiment-name "$name" --timestamp src \
     --max-num-iterations "$ITERS" --steps-per-save 1000 --save-only-latest-checkpoint True \
     --vis tensorboard --logging.steps-per-log 500 --viewer.quit-on-train-completion True \
     --steps-per-eval-all-images 1000000 --steps-per-eval-batch 1000000 --steps-per-eval-image 1000000 \
