@@ -11,7 +11,8 @@
 #   2. the object's oriented box in the model's frame (scene_capture.py find-box: cameras' look-at
 #      point, support plane, clusters above it; PICK=round|elongated|largest, default round = the
 #      apple), or the box given as OBB_CENTER / OBB_ROTATION / OBB_SCALE ("x y z" each);
-#   3. ns-cage-deform with that box: a learned cage onto a mug mesh (TARGET), and a manual edit
+#   3. ns-cage-deform with that box: a learned cage onto a mug mesh (TARGET, default the mug of the
+#      data folder DATA lies in: <data>/meshes/mug/mujoco_mug.obj, y up), and a manual edit
 #      (the learned source cage squashed to 0.6 of its height and widened 1.25x about its base);
 #   4. checks (outside-box Gaussians bitwise equal, support and base displacement), renders of
 #      training cameras before/after with zooms on the contact region, ns-export of each run.
@@ -25,7 +26,7 @@ OUT_DIR=$(mkdir -p "${1:?usage: scene_capture.sh OUT_DIR [DATA]}" && cd "$1" && 
 DATA=${2:-../shared/data/multiview/fruit_mattress}
 ITERS=${ITERS:-6000}
 PICK=${PICK:-round}
-TARGET=${TARGET:-../shared/data/meshes/mug/mujoco_mug.obj}
+TARGET=${TARGET:-$(dirname "$(dirname "$DATA")")/meshes/mug/mujoco_mug.obj}  # DATA's data folder
 WORK=${WORK:-/tmp/scene_capture}
 LOG=$OUT_DIR/scene_capture_log.txt
 T0=$(date +%s)
