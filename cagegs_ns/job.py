@@ -41,7 +41,7 @@ from cagegs_ns.select import SelectionSettings
 from cagegs_ns.threads import configure_threads
 from cagegs_ns.types import Cage, Splats
 
-CONSOLE = Console(stderr=True)
+CONSOLE = Console(stderr=True, soft_wrap=True)
 
 
 def _flag(name: str) -> Any:
@@ -1044,7 +1044,8 @@ def report_files(
     title: str | None = None,
 ) -> dict[str, bytes | str]:
     """The files beside the result: cages as OBJ (``cage_interpolated.obj`` when λ ≠ 1) and the
-    report PNG (``deform_report.png``)."""
+    report PNG (``deform_report.png``: the learned, manual or fitted cages over the source)."""
+    from cagegs_ns.cage.report import render_cage_report, render_report
     from cagegs_ns.io.mesh import obj_text
 
     cs, cd = cages.cage_src, cages.cage_dst
@@ -1059,13 +1060,35 @@ def report_files(
         )
     if cages.png is not None:
         files["deform_report.png"] = cages.png
-    elif report_png and cages.learned is not None and source_points is not None:
-        from cagegs_ns.cage.report import render_report
-
-        files["deform_report.png"] = render_report(
-            cages.learned, source_points, cages.target_points, title=title
-        )
+    elif report_png and source_points is not None:
+        if cages.learned is not None:
+            png = render_report(cages.learned, source_points, cages.target_points, title=title)
+        else:
+            png = render_cage_report(cs, cd, source_points, title=title)
+        files["deform_report.png"] = png
     return files
+
+
+def fold_hint(
+    source_points: torch.Tensor, target_points: torch.Tensor, target: Target, source_up: str, seed: int = 0
+) -> str:
+    """What usually fixes a learned cage that folds: the frames of source and target. When the
+    target's yaw was given, the yaw search is tried (cheap) and its choice named."""
+    hint = (
+        "source and target are usually in different frames then: give their up axes (--source-up, "
+        "--target-up, e.g. --source-up z --target-up y)"
+    )
+    if target.yaw == "auto":
+        return hint
+    from cagegs_ns.targets import search_yaw
+
+    yaw, scores = search_yaw(source_points, target_points, up=source_up, seed=seed)
+    if yaw % 360 == 0:
+        return hint + " or try --target-yaw auto"
+    return (
+        f"{hint} or --target-yaw auto (it turns this target by a further {yaw:g}°: Chamfer "
+        f"{scores[yaw]:.4g} against {scores[min(scores, key=lambda k: abs(k))]:.4g})"
+    )
 
 
 def write(
@@ -1083,8 +1106,8 @@ def write(
 
     The cagegs viewer buffers (:func:`cagegs_ns.types.viewer_buffers`) go into the run's checkpoint
     for ``method="cagegs"``, with the oriented box ``selection_box`` (if any) as the
-    ``cage_obb_*`` buffers. With a .ply source the cages are written beside the .ply as
-    ``<stem>.cage_source.obj`` etc.
+    ``cage_obb_*`` buffers. With a .ply source the files and the report are written beside the
+    .ply as ``<stem>.cage_source.obj``, ``<stem>.deform_report.json``, ``<stem>.deform_report.png``.
     """
     from cagegs_ns.io.atomic import atomic_write_text
     from cagegs_ns.io.ply import write_gaussian_ply
@@ -1126,10 +1149,17 @@ def write(
         write_gaussian_ply(output.output_ply, result.splats)
         written.ply_path = Path(output.output_ply)
         if source.config is None:
+            from cagegs_ns.io.atomic import atomic_write_bytes
+            from cagegs_ns.ns.run_writer import REPORT_NAME, report_json
+
             stem = Path(output.output_ply)
-            for name, data in files.items():
-                if name.endswith(".obj"):
-                    atomic_write_text(stem.with_name(f"{stem.stem}.{name}"), str(data))
+            beside = {**files, REPORT_NAME: report_json(jsonable(report or {}))}
+            for name, data in beside.items():
+                path = stem.with_name(f"{stem.stem}.{name}")
+                if isinstance(data, str):
+                    atomic_write_text(path, data)
+                else:
+                    atomic_write_bytes(path, bytes(data))
         CONSOLE.print(f"[bold green]wrote[/bold green] {output.output_ply}")
     return written
 
@@ -1254,6 +1284,13 @@ def run(job: Job) -> Outcome:
         else:
             result = deform(splats, cages.cage_src, cages.cage_dst, job.deform, device=device, seed=seed)
     notes += result.notes
+    learn_points = None  # the source samples in the frame the cage was learned in
+    if selection is not None:
+        scene = selection.scene
+        learn_points = selection.points if scene is None else scene.frame.to_local(selection.points)
+    if result.stats.get("det_nonpositive", 0) and cages.method == "learn":
+        with timer("fold_hint"):
+            notes.append(fold_hint(learn_points, cages.target_points, job.target, job.source.up, seed))
     report["deformation"] = jsonable(result.stats)
     report["outside_source_cage"] = result.field.num_outside
     for note in notes:
@@ -1265,12 +1302,8 @@ def run(job: Job) -> Outcome:
         files = report_files(
             cages,
             job.deform.interpolation,
-            source_points=None
-            if selection is None
-            else selection.points
-            if selection.scene is None
-            else selection.scene.frame.to_local(selection.points),  # the learning frame
-            report_png=job.output.report_png and target.kind != "manual",
+            source_points=splats.means if learn_points is None else learn_points,
+            report_png=job.output.report_png,
             title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
         )
         files.update(target.files)

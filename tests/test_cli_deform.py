@@ -358,3 +358,124 @@ def test_scattered_source_gaussians_warn_and_filter(tmp_path, source, capsys):
         verts = read_cage(out.with_name(f"{out.stem}.cage_source.obj")).verts
         extents[mode] = float((verts.amax(0) - verts.amin(0)).max())
     assert extents["density"] < 0.5 * extents["none"]  # the cage hugs the object, not the floaters
+
+
+# ---------------------------------------------------------------------------------------------
+# what the user sees: reports where they look, whole commands, no noise, a hint for folds
+# ---------------------------------------------------------------------------------------------
+
+
+def test_load_ply_writes_the_report_beside_the_ply(tmp_path, source):
+    import json
+
+    import numpy as np
+
+    from cagegs_ns.io.ply import write_gaussian_ply
+
+    ply = tmp_path / "in.ply"
+    write_gaussian_ply(ply, source)
+    target = tmp_path / "target.npy"
+    np.save(target, source.means.double().numpy() * np.array([1.3, 1.0, 0.8]))
+    out = tmp_path / "out.ply"
+    rc = _run(["--load-ply", str(ply), "--target", str(target), "--output-ply", str(out), "--device", "cpu",
+               "--learn.num-steps", "5", "--learn.refine-steps", "0"])  # fmt: skip
+    assert rc == 0
+    report = json.loads((tmp_path / "out.deform_report.json").read_text())
+    assert report["num_gaussians"] == source.num and report["learning"]["losses"]
+    assert (tmp_path / "out.deform_report.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "out.cage_source.obj").is_file()
+
+
+def test_manual_cage_run_has_a_png_titled_with_the_source_run(
+    example_run, affine_cages, tmp_path, monkeypatch
+):
+    import cagegs_ns.cage.report as report_mod
+
+    titles = []
+    real = report_mod.render_cage_report
+
+    def spy(*args, **kwargs):
+        titles.append(kwargs.get("title"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(report_mod, "render_cage_report", spy)
+    src_cage, dst_cage, _, _, _ = affine_cages
+    rc = _run(["--load-config", str(example_run), "--source-cage", str(src_cage), "--deformed-cage", str(dst_cage),
+               "--output-dir", str(tmp_path), "--timestamp", "png", "--device", "cpu"])  # fmt: skip
+    assert rc == 0
+    png = tmp_path / "example" / "cagegs" / "png" / "deform_report.png"
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    run_name = "/".join(example_run.parent.parts[-3:])
+    assert titles and titles[0].startswith(run_name) and "config.yml" not in titles[0], titles
+
+
+def test_loss_panel_shows_every_curve():
+    """The log axis spans the curves' meaningful values, not 1e-33 ... 1: a term that is ~0 sits on
+    the floor, and a small but real term (1e-4) is inside the axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cagegs_ns.cage.report import LOSS_RANGE_DECADES, _loss_panel
+
+    steps = 50
+    losses = [
+        {"total": 1.0 - 0.01 * i, "chamfer": 0.5 - 0.005 * i, "mvc": 1e-33, "p2f": 1e-4 + 1e-6 * i}
+        for i in range(steps)
+    ]
+    fig, ax = plt.subplots()
+    _loss_panel(ax, losses, "loss")
+    lo, hi = ax.get_ylim()
+    plt.close(fig)
+    assert lo <= 1e-4 and hi >= 1.0
+    assert hi / lo <= 10 ** (LOSS_RANGE_DECADES + 1)
+
+
+def test_fold_warning_names_the_frame_flags(tmp_path, source, capsys, monkeypatch):
+    """A learned cage that folds (here: a mirrored one) gets a hint at --source-up/--target-up and
+    the yaw search."""
+    import numpy as np
+
+    import cagegs_ns.job as job_mod
+    from cagegs_ns.cage.learn import learn_cages
+    from cagegs_ns.io.ply import write_gaussian_ply
+
+    def mirrored(*args, **kwargs):
+        learned = learn_cages(*args, **kwargs)
+        verts = learned.cage_dst.verts.clone()
+        verts[:, 0] = 2 * verts[:, 0].mean() - verts[:, 0]
+        learned.cage_dst = learned.cage_dst.with_verts(verts)
+        return learned
+
+    monkeypatch.setattr(job_mod, "learn_cages", mirrored)
+    ply = tmp_path / "in.ply"
+    write_gaussian_ply(ply, source)
+    target = tmp_path / "target.npy"
+    np.save(target, source.means.double().numpy() * np.array([1.3, 1.0, 0.8]))
+    capsys.readouterr()
+    rc = _run(["--load-ply", str(ply), "--target", str(target), "--output-ply", str(tmp_path / "o.ply"),
+               "--device", "cpu", "--learn.num-steps", "3", "--learn.refine-steps", "0"])  # fmt: skip
+    err = " ".join(capsys.readouterr().err.split())
+    assert rc == 0
+    assert "det J <= 0" in err
+    assert "--source-up" in err and "--target-up" in err and "--target-yaw auto" in err
+
+
+def test_printed_commands_are_whole_lines_and_quiet(example_run, affine_cages, tmp_path):
+    """ns-viewer / ns-export commands each on one line at 80 columns; no torch/nerfstudio warnings."""
+    src_cage, dst_cage, _, _, _ = affine_cages
+    out = tmp_path / ("a_rather_long_folder_name_" * 3) / "runs"
+    env = {**os.environ, "COLUMNS": "80"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "cagegs_ns.cli.deform", "--load-config", str(example_run), "--source-cage",
+         str(src_cage), "--deformed-cage", str(dst_cage), "--output-dir", str(out), "--timestamp", "cmd",
+         "--device", "cpu"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    config = (out / "example" / "cagegs" / "cmd" / "config.yml").resolve()
+    lines = [ln.strip() for ln in proc.stdout.splitlines()]
+    assert f"ns-viewer --load-config {config}" in lines, proc.stdout
+    assert f"ns-export gaussian-splat --load-config {config} --output-dir {config.parent / 'export'}" in lines
+    assert "Warning" not in proc.stderr and "warn(" not in proc.stderr, proc.stderr

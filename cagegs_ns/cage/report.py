@@ -1,4 +1,5 @@
-"""A PNG report of a learned cage pair: point sets and cages from three views, plus the loss curve."""
+"""A PNG report of a cage pair: point sets and cages from three views, plus the loss curve of a
+learned pair."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from torch import Tensor
 
 from cagegs_ns.cage.learn import LearnedCages
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
+from cagegs_ns.types import Cage
 
 # (horizontal axis, vertical axis, title) in a y-up frame.
 _VIEWS = ((0, 1, "front (x, y)"), (2, 1, "side (z, y)"), (0, 2, "top (x, z)"))
@@ -30,6 +32,24 @@ def _edges(faces: np.ndarray) -> np.ndarray:
     return np.unique(np.sort(e, axis=1), axis=0)
 
 
+LOSS_RANGE_DECADES = 6.0
+"""The loss panel spans at most this many decades below the largest value."""
+
+
+def loss_limits(curves: list[np.ndarray]) -> tuple[float, float]:
+    """Log-scale y limits that show every curve: from the lowest curve's typical values (its 5th
+    percentile of positive values) up to the largest value, at most :data:`LOSS_RANGE_DECADES`
+    decades apart (values below are drawn at the floor)."""
+    positive = [c[np.isfinite(c) & (c > 0)] for c in curves]
+    positive = [c for c in positive if c.size]
+    if not positive:
+        return 1e-3, 1.0
+    hi = max(float(c.max()) for c in positive)
+    lo = min(float(np.percentile(c, 5)) for c in positive)
+    lo = max(lo, hi * 10.0**-LOSS_RANGE_DECADES)
+    return lo / 1.5, hi * 1.5
+
+
 def render_report(
     learned: LearnedCages,
     source_points: Tensor,
@@ -37,12 +57,13 @@ def render_report(
     max_points: int = 4000,
     title: str | None = None,
 ) -> bytes:
-    """Render the report as PNG bytes.
+    """Render the report of a learned cage pair as PNG bytes.
 
     Rows: source samples with C_s; target samples; deformed source samples with C_s→t over the
     target; each seen from the front, the side and the top (y up). A fourth row shows the loss
-    curve (total and each term, log scale). Everything is drawn in the normalised frames used for
-    learning, so source and target are comparable whatever their world placement.
+    curve (total and each term, log scale, see :func:`loss_limits`). Everything is drawn in the
+    normalised frames used for learning, so source and target are comparable whatever their world
+    placement.
 
     Args:
         learned: the result of ``learn_cages``.
@@ -51,12 +72,6 @@ def render_report(
         max_points: points drawn per set.
         title: optional figure title.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-
     cage_src, cage_dst = learned.normalised_cages()
     src = _subsample(
         _np((source_points.to(torch.float64) - learned.source_center.cpu()) / learned.source_scale.cpu()),
@@ -68,19 +83,71 @@ def render_report(
         max_points,
         1,
     )
+    loss_title = (
+        f"loss — Chamfer (normalised) {learned.chamfer_before:.3g} → {learned.chamfer_after:.3g}, "
+        f"{learned.timings.get('total', float('nan')):.1f} s"
+    )
+    return _render(src, tgt, cage_src, cage_dst, learned.losses, loss_title, title)
+
+
+def render_cage_report(
+    cage_src: Cage, cage_dst: Cage, source_points: Tensor, max_points: int = 4000, title: str | None = None
+) -> bytes:
+    """Render the report of a given (manual) cage pair as PNG bytes: the source samples with C_s and
+    the deformed samples with C_s→t, from the front, the side and the top, in the source's
+    normalised frame (centred on its bounding box, divided by its largest absolute coordinate).
+
+    Args:
+        cage_src: the source cage (world frame).
+        cage_dst: the deformed cage (same faces).
+        source_points: [P, 3] source samples in the world frame.
+        max_points: points drawn.
+        title: optional figure title.
+    """
+    from cagegs_ns.ops.chamfer import normalise_points
+
+    pts = source_points.detach().cpu().to(torch.float64)
+    _, center, scale = normalise_points(pts, "maxabs")
+    norm = lambda v: (v.detach().cpu().to(torch.float64) - center) / scale  # noqa: E731
+    src = _subsample(_np(norm(pts)), max_points, 0)
+    cs, cd = (
+        Cage(norm(cage_src.verts), cage_src.faces.cpu()),
+        Cage(norm(cage_dst.verts), cage_src.faces.cpu()),
+    )
+    return _render(src, None, cs, cd, [], None, title)
+
+
+def _render(
+    src: np.ndarray,
+    tgt: np.ndarray | None,
+    cage_src: Cage,
+    cage_dst: Cage,
+    losses: list[dict[str, float]],
+    loss_title: str | None,
+    title: str | None,
+) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
     vs, vd = cage_src.verts.detach().cpu().to(torch.float64), cage_dst.verts.detach().cpu().to(torch.float64)
     faces = cage_src.faces.cpu()
     phi, _ = mean_value_coordinates_chunked(torch.from_numpy(src), vs, faces)
     deformed = _np(phi @ vd)
     edges = _edges(faces.numpy())
 
-    fig = plt.figure(figsize=(13, 16), dpi=80)
-    grid = fig.add_gridspec(4, 3, height_ratios=[1, 1, 1, 0.8])
-    rows = (
-        ("source + C_s", [(src, "tab:blue")], _np(vs)),
-        ("target", [(tgt, "tab:orange")], None),
-        ("deformed + C_s→t over target", [(tgt, "tab:orange"), (deformed, "tab:green")], _np(vd)),
-    )
+    rows = [("source + C_s", [(src, "tab:blue")], _np(vs))]
+    if tgt is not None:
+        rows.append(("target", [(tgt, "tab:orange")], None))
+        rows.append(("deformed + C_s→t over target", [(tgt, "tab:orange"), (deformed, "tab:green")], _np(vd)))
+    else:
+        rows.append(("deformed + C_s→t", [(deformed, "tab:green")], _np(vd)))
+    with_loss = loss_title is not None
+    heights = [1.0] * len(rows) + ([0.8] if with_loss else [])
+    fig = plt.figure(figsize=(13, 4 * sum(heights)), dpi=80)
+    grid = fig.add_gridspec(len(heights), 3, height_ratios=heights)
     for r, (name, sets, cage_v) in enumerate(rows):
         for c, (ax_h, ax_v, view) in enumerate(_VIEWS):
             ax = fig.add_subplot(grid[r, c])
@@ -93,28 +160,8 @@ def render_report(
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title(f"{name} — {view}", fontsize=9)
             ax.tick_params(labelsize=7)
-    ax = fig.add_subplot(grid[3, :])
-    if learned.losses:
-        keys = sorted({k for rec in learned.losses for k in rec} - {"stage"})
-        steps = np.arange(len(learned.losses))
-        refine = [i for i, rec in enumerate(learned.losses) if rec.get("stage") == 2.0]
-        if refine:  # the second stage: deformed-cage vertices optimised directly
-            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
-            ax.text(
-                refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7
-            )
-        for k in keys:
-            vals = np.array([rec.get(k, np.nan) for rec in learned.losses], dtype=np.float64)
-            style = dict(color="k", lw=1.6, ls="--") if k == "total" else dict(lw=1.0)
-            ax.plot(steps, np.where(vals > 0, vals, np.nan), label=k, **style)
-        ax.set_yscale("log")
-        ax.legend(fontsize=8, ncol=len(keys))
-    ax.set_xlabel("step")
-    ax.set_title(
-        f"loss — Chamfer (normalised) {learned.chamfer_before:.3g} → {learned.chamfer_after:.3g}, "
-        f"{learned.timings.get('total', float('nan')):.1f} s",
-        fontsize=9,
-    )
+    if with_loss:
+        _loss_panel(fig.add_subplot(grid[len(rows), :]), losses, loss_title)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -122,3 +169,26 @@ def render_report(
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
+
+
+def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
+    if losses:
+        keys = sorted({k for rec in losses for k in rec} - {"stage"})
+        steps = np.arange(len(losses))
+        refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
+        if refine:  # the second stage: deformed-cage vertices optimised directly
+            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
+            ax.text(
+                refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7
+            )
+        curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
+        lo, hi = loss_limits(curves)
+        for k, vals in zip(keys, curves, strict=True):
+            style = dict(color="k", lw=1.6, ls="--") if k == "total" else dict(lw=1.0)
+            shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
+            ax.plot(steps, shown, label=k, **style)
+        ax.set_yscale("log")
+        ax.set_ylim(lo, hi)
+        ax.legend(fontsize=8, ncol=len(keys))
+    ax.set_xlabel("step")
+    ax.set_title(loss_title, fontsize=9)
