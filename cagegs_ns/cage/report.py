@@ -107,6 +107,7 @@ def render_cage_report(
     from cagegs_ns.ops.chamfer import normalise_points
 
     pts = source_points.detach().cpu().to(torch.float64)
+    pts = pts[torch.isfinite(pts).all(1)]
     _, center, scale = normalise_points(pts, "maxabs")
     norm = lambda v: (v.detach().cpu().to(torch.float64) - center) / scale  # noqa: E731
     src = _subsample(_np(norm(pts)), max_points, 0)
