@@ -143,7 +143,7 @@ def test_video_along_an_orbit_with_the_cpu_preview(runs, tmp_path):
     import av
 
     from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, orbit_cameras, run_animation
-    from cagegs_ns.io.checkpoint import eval_setup_any_run
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     run_a, _, _, source = runs
     _, pipeline, _, _ = eval_setup_any_run(run_a, test_mode="inference")

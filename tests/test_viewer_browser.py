@@ -45,7 +45,7 @@ def browser_run(example_run, tmp_path_factory):
     """A cagegs run of the example Gaussians by an icosphere cage pair, with the state file on."""
     from cagegs_ns.cage.template import icosphere
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
-    from cagegs_ns.io.run_writer import write_run
+    from cagegs_ns.ns.run_writer import write_run
     from cagegs_ns.ops.deform import apply_deformation, compute_deformation
     from cagegs_ns.types import Cage
 

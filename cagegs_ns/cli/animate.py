@@ -239,7 +239,7 @@ class FrameRenderer:
 
 def load_renderer(cmd: AnimateCommand, run: RunDeformation, count: int) -> FrameRenderer:
     """Load the run with nerfstudio; the cameras of ``--camera-path`` or an orbit around the object."""
-    from cagegs_ns.io.checkpoint import eval_setup_any_run
+    from cagegs_ns.ns.config_io import eval_setup_any_run
 
     _, pipeline, _, _ = eval_setup_any_run(Path(cmd.load_config), test_mode="inference")
     model = pipeline.model
