@@ -1302,7 +1302,7 @@ def run(job: Job) -> Outcome:
         files = report_files(
             cages,
             job.deform.interpolation,
-            source_points=splats.means if learn_points is None else learn_points,
+            source_points=learn_points if cages.method == "learn" else splats.means,
             report_png=job.output.report_png,
             title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
         )
