@@ -4,7 +4,10 @@ Runs the same job (the package's procedural example: N Gaussians, cage learning,
 of them) in a fresh process, once on the machine as it is ("quiet") and once beside a competing
 PyTorch process with ``--competitor-threads`` intra-op threads ("loaded"), for each ``--threads``
 setting (``auto`` = ``configure_threads(None)``; a number is used as given). The competitor stops
-itself after ``--competitor-max-s`` and is stopped by the benchmark when the job ends. Prints both
+itself after ``--competitor-max-s`` and is stopped by the benchmark when the job ends. It runs in a
+session of its own by default, as a job started from another terminal would: where the kernel
+shares CPU time between sessions first (Linux autogroup), one started in the job's own session
+(``--competitor-session same``) takes its CPU time out of the job's share. Prints both
 wall clocks and their ratio; writes ``benchmarks/results/contention_<machine>.json`` with the
 machine, the load averages before each run, the thread count each job chose, and the commands.
 
@@ -129,6 +132,12 @@ def main() -> None:
     ap.add_argument("--refine-steps", type=int, default=60, help="refinement steps")
     ap.add_argument("--competitor-threads", type=int, default=2)
     ap.add_argument("--competitor-max-s", type=float, default=900.0)
+    ap.add_argument(
+        "--competitor-session",
+        choices=["new", "same"],
+        default="new",
+        help="start the competitor in a session of its own (a job started elsewhere) or in this one",
+    )
     ap.add_argument("--job-max-s", type=float, default=900.0, help="a job running longer is stopped")
     ap.add_argument("--skip-quiet", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
@@ -167,7 +176,9 @@ def main() -> None:
             str(args.competitor_threads),
             str(args.competitor_max_s),
         ]
-        competitor = subprocess.Popen(comp_cmd, env=env)
+        # own session: on Linux with autogroup scheduling, another job started elsewhere (another
+        # terminal, another user) shares the CPUs with this one as a separate group
+        competitor = subprocess.Popen(comp_cmd, env=env, start_new_session=args.competitor_session == "new")
         try:
             time.sleep(3.0)  # the competitor is running before the job starts
             row["loaded"] = _run_job(cmd, env, args.job_max_s)
@@ -202,11 +213,21 @@ def main() -> None:
             "learning_steps": [args.steps, args.refine_steps],
             "samples": args.samples,
             "competitor": f"PyTorch loop with {args.competitor_threads} intra-op threads",
+            "competitor_session": args.competitor_session,
+            "sched_autogroup_enabled": _autogroup(),
         },
         "rows": rows,
     }
     out.write_text(json.dumps(payload, indent=1))
     print(f"wrote {out}")
+
+
+def _autogroup() -> str | None:
+    """The kernel's autogroup setting (1: CPU time is shared between sessions first), if any."""
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip()
+    except OSError:
+        return None
 
 
 def _fmt(run: dict) -> str:
