@@ -515,7 +515,8 @@ class SelectionSettings:
     """The box axis the support's normal follows (auto: the axis with the densest support layer)."""
     base: Literal["pin", "free"] = "pin"
     """pin: translate the deformed object along the support's normal so its lowest point stays on
-    the support; free: leave the cage's placement as learned (the object may float or sink)."""
+    the support; free: leave the cage's placement as learned (the object's body may then rise or
+    sink; the contact fade still holds its lowest layer at the support, --support none frees it)."""
     contact_band: float = 0.05
     """Height above the support layer, as a fraction of the object's height, over which the
     deformation fades in from zero (no seam where the object meets its support); 0: a hard edge."""
