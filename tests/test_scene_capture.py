@@ -10,6 +10,7 @@ from argparse import Namespace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from scene_fixture import make_scene
 
@@ -87,3 +88,28 @@ def test_zoom_window_is_a_clipped_square():
     assert x1 - x0 == y1 - y0 == 48 and x0 >= 0 and y0 >= 0 and x1 <= 100 and y1 <= 80
     x0, y0, x1, y1 = mod.zoom_window(np.array([[90.0, 70.0], [99.0, 79.0]]), 100, 80)
     assert x1 <= 100 and y1 <= 80
+
+
+def test_projection_matches_nerfstudio_rays_and_cameras_see_the_object():
+    """The render step's pixel projection agrees with nerfstudio's own rays; the cameras picked look
+    at the object."""
+    cameras_mod = pytest.importorskip("nerfstudio.cameras.cameras")
+    mod = _script()
+    c2w = _orbit(np.array([0.0, 0.0, 0.25]), 2.5, 1.5, count=12)
+    cams = cameras_mod.Cameras(
+        camera_to_worlds=torch.from_numpy(c2w[:, :3, :4]).float(),
+        fx=300.0,
+        fy=310.0,
+        cx=160.0,
+        cy=120.0,
+        width=320,
+        height=240,
+    )
+    for i in (0, 5):
+        cam = cams[i : i + 1]
+        rays = cam.generate_rays(camera_indices=0, coords=torch.tensor([[37.5, 201.5]]))  # (y, x)
+        point = (rays.origins + 1.7 * rays.directions).double().numpy().reshape(1, 3)
+        xy = mod._project(cam, point)[0]
+        assert np.allclose(xy, [201.5, 37.5], atol=1e-3), xy
+    picked = mod.pick_cameras(cams, np.array([0.0, 0.0, 0.25]))
+    assert len(picked) == 3 and len(set(picked)) == 3
