@@ -492,7 +492,9 @@ def object_frame(box: Box, up_dir: Tensor) -> ObjectFrame:
     """:class:`ObjectFrame` of a box with the given up direction ([3], unit, model frame)."""
     rot = box.rotation_matrix
     y = up_dir.to(torch.float64) / up_dir.norm()
-    k = int(torch.argmin((rot.T @ y).abs()))
+    # x: the box axis that precedes the up axis in the cycle x -> y -> z, so that the frame is the
+    # box's own frame (no turn about up) whichever way the fitted normal tilts by a hair
+    k = (int(torch.argmax((rot.T @ y).abs())) + 2) % 3
     x = rot[:, k] - (rot[:, k] @ y) * y
     x = x / x.norm()
     z = torch.linalg.cross(x, y)

@@ -181,7 +181,7 @@ def test_example_source_run_opens_in_stock_nerfstudio(example_cli, alexnet_stub,
     assert PlyData.read(str(tmp_path / "splat.ply"))["vertex"].count == N_SMALL
 
 
-def test_example_deforms_the_chair_and_leaves_the_clutter(example_cli):
+def test_example_deforms_the_chair_and_leaves_the_rest(example_cli):
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
 
     exp = example_cli["out"] / "example"
@@ -191,33 +191,24 @@ def test_example_deforms_the_chair_and_leaves_the_clutter(example_cli):
     _, after, _ = load_splatfacto_checkpoint(find_latest_checkpoint(dfm / "config.yml"))
     scene = make_procedural_scene(n=N_SMALL, seed=0)
     torch.testing.assert_close(before.means, scene.splats.means, atol=0, rtol=0)
-    clutter = torch.from_numpy(scene.clutter_mask)
-    for name in ("means", "opacities", "features_dc"):
-        assert torch.equal(getattr(after, name)[clutter], getattr(before, name)[clutter]), name
-    # the covariance and view-dependent colour of the wall and the crate are unchanged (their
-    # quaternion/scale parameters may be re-expressed)
-    torch.testing.assert_close(_cov(after.index(clutter)), _cov(before.index(clutter)), rtol=1e-5, atol=1e-9)
-    torch.testing.assert_close(after.features_rest[clutter], before.features_rest[clutter], rtol=0, atol=1e-5)
+    x = scene.splats.means.double().numpy()
+    box = scene.object_box
+    inside = box.within(x)
+    out = torch.from_numpy(~inside)
+    assert scene.clutter_mask[~inside].any() and scene.floor_mask[~inside].any()
+    for name in GAUSS_PARAM_NAMES:  # the wall, the crate and the floor outside the box: bitwise
+        assert torch.equal(getattr(after, name)[out], getattr(before, name)[out]), name
+    # the floor in the box stays in place (within 1 % of the box height), the chair stays on it
+    height = box.scale[1]
+    floor_in = torch.from_numpy(inside & scene.floor_mask)
+    assert floor_in.any()
+    assert (after.means[floor_in] - before.means[floor_in]).norm(dim=1).max() <= 0.01 * height
     chair = torch.from_numpy(scene.object_mask)
+    assert abs(float(after.means[chair][:, 1].min()) - scene.floor_height) <= 0.02 * height
     assert (after.means[chair] - before.means[chair]).norm(dim=1).median() > 1e-3
     report = json.loads((dfm / "deform_report.json").read_text())
-    assert report["settings"]["deform"]["outside"] == "keep"
+    assert report["settings"]["selection"]["obb_center"] == list(box.center)
     assert report["settings"]["learn"]["num_steps"] == 12
-
-
-def _cov(splats) -> torch.Tensor:
-    q = torch.nn.functional.normalize(splats.quats.double(), dim=-1)
-    w, x, y, z = q.unbind(-1)
-    r = torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    ).reshape(-1, 3, 3)  # fmt: skip
-    m = r * splats.scales.double().exp()[:, None, :]
-    return m @ m.transpose(1, 2)
 
 
 def test_example_help_matches_its_defaults():
@@ -267,10 +258,8 @@ def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, cap
     assert "scored Gaussians (in the run's box)" in rows
     chair = json.loads((tmp_path / "a.json").read_text())["chamfer"]
     scene = make_procedural_scene(n=N_SMALL, seed=0)
-    crop = json.loads((dfm / "deform_report.json").read_text())["settings"]["selection"]["crop_box"]
-    x = scene.splats.means.double().numpy()
-    in_box = ((x >= np.array(crop[:3])) & (x <= np.array(crop[3:]))).all(1)
-    assert chair["selection"]["count"] == int(in_box.sum()) and not in_box[~scene.object_mask].any()
+    in_box = scene.object_box.within(scene.splats.means)
+    assert chair["selection"]["count"] == int(in_box.sum()) and not in_box[scene.clutter_mask].any()
     assert chair["reduction"] > 0
     argv = [*base, "--selection", "all", "--output-json", str(tmp_path / "b.json")]
     assert tyro.cli(EvalCommand, args=argv).main() == 0

@@ -222,6 +222,17 @@ def test_object_frame_is_right_handed():
     assert torch.allclose(frame.to_world(frame.to_local(p)), p, atol=1e-12)
 
 
+@pytest.mark.parametrize("tilt", [(1e-3, 1e-4), (1e-4, 1e-3), (-1e-3, 2e-3)])
+def test_object_frame_does_not_turn_about_up_when_the_normal_tilts(tilt):
+    """A support normal a hair off the box's y axis (as a fitted plane is) gives the box's own frame,
+    not one turned by a quarter about up (which would turn the target against the object)."""
+    box = OrientedBox.from_flags((0, 0, 0), (0.0, 0.0, 0.4), (1, 1, 1))
+    rot = box.rotation_matrix
+    up = rot[:, 1] + tilt[0] * rot[:, 0] + tilt[1] * rot[:, 2]
+    frame = object_frame(box, up / up.norm())
+    assert torch.allclose(frame.rotation, rot, atol=5e-3)
+
+
 # ------------------------------------------------------------------------------------ end to end
 
 

@@ -3,7 +3,8 @@
 It generates a procedural scene (a textured chair on a floor, with a wall and a crate) as a real
 splatfacto run with a tiny dataset, and a procedural target mesh (the chair with a taller back,
 longer legs and a wider seat), then runs ``ns-cage-deform`` on the chair alone, selected by a box
-around it (the rest of the scene is left as it is), and prints the commands that open the result.
+around it (the rest of the scene is left as it is, the floor under the chair stays in place), and
+prints the commands that open the result.
 
 Layout (nerfstudio's): ``<output-dir>/<experiment-name>/`` holds ``data/`` and ``target.obj``, the
 source run ``splatfacto/<timestamp>/`` and the deformed run ``cagegs/<timestamp>/``.
@@ -78,14 +79,21 @@ class ExampleCommand:
 
 
 def select_object(job, scene, console: Console) -> None:
-    """Deform only the scene's chair: the Gaussians in a box around it; the rest stays as it is."""
-    lo_hi = scene.crop_box()
-    job.selection.crop_box = lo_hi
-    job.deform.outside = "keep"
+    """Deform only the scene's chair: the oriented box around it selects it (as ns-export's --obb-*);
+    everything outside the box stays as it is and the floor under the chair stays in place."""
+    box = scene.object_box
+    job.selection.obb_center, job.selection.obb_rotation, job.selection.obb_scale = (
+        box.center,
+        box.rotation,
+        box.scale,
+    )
+
+    def three(values) -> str:
+        return " ".join(f"{v:g}" for v in values)
+
     console.print(
-        "[bold]example[/bold] selecting the chair with --crop-box "
-        + " ".join(f"{v:g}" for v in lo_hi)
-        + " --outside keep"
+        f"[bold]example[/bold] selecting the chair with --obb-center {three(box.center)} "
+        f"--obb-rotation {three(box.rotation)} --obb-scale {three(box.scale)}"
     )
 
 
