@@ -259,7 +259,10 @@ def test_ns_cage_eval_scores_the_chair_of_the_example(example_cli, tmp_path, cap
     chair = json.loads((tmp_path / "a.json").read_text())["chamfer"]
     scene = make_procedural_scene(n=N_SMALL, seed=0)
     in_box = scene.object_box.within(scene.splats.means)
-    assert chair["selection"]["count"] == int(in_box.sum()) and not in_box[scene.clutter_mask].any()
+    assert not in_box[scene.clutter_mask].any()
+    # the chair in the box, without the floor under it (nor the soles of its feet, which lie on it)
+    chair_in_box = in_box & scene.object_mask
+    assert 0.95 * chair_in_box.sum() <= chair["selection"]["count"] <= chair_in_box.sum()
     assert chair["reduction"] > 0
     argv = [*base, "--selection", "all", "--output-json", str(tmp_path / "b.json")]
     assert tyro.cli(EvalCommand, args=argv).main() == 0

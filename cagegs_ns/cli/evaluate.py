@@ -55,8 +55,9 @@ class EvalCommand:
     --no-run-frame uses the plain defaults instead."""
     selection: Literal["run", "all"] = "run"
     """Gaussians the Chamfer distance scores. run: those whose source centres lie in the box the run
-    was deformed with (ns-cage-deform's --crop-box or --obb-*, from deform_report.json), the object of
-    a scene; all Gaussians when the run recorded no box. all: every Gaussian."""
+    was deformed with (ns-cage-deform's --crop-box or --obb-*, from deform_report.json) and above the
+    support plane it found there, the object of a scene; all Gaussians when the run recorded no box.
+    all: every Gaussian."""
     source_config: Optional[Path] = None
     """The source run: adds its Chamfer to the target (the no-deformation baseline) and its scales when the
     run has no cage buffers."""
@@ -304,6 +305,15 @@ def select_scored(
     if centres is None:
         centres = splats.means
     mask = _in_box(kind, params, centres)
+    plane = ((report or {}).get("selection") or {}).get("support_plane")
+    on_support = ""
+    if kind == "obb" and plane:  # the support under the object (floor, table top) is not the object
+        import torch
+
+        normal = torch.tensor(plane["normal"], dtype=torch.float64)
+        height = centres.detach().cpu().double() @ normal - float(plane["offset"])
+        mask = mask & (height > float(plane["tolerance"]))
+        on_support = ", above its support plane"
     count = int(mask.sum())
     if count == 0:
         raise ValueError(f"no Gaussian of the run lies in its recorded {kind} box; use --selection all")
@@ -315,7 +325,7 @@ def select_scored(
             if src_splats.num == n
             else src_splats.index(_in_box(kind, params, src_splats.means))
         )
-    description = f"in the run's {flag} box, by {whose} (--selection all scores every Gaussian)"
+    description = f"in the run's {flag} box{on_support}, by {whose} (--selection all scores every Gaussian)"
     return splats.index(mask), src, {"box": kind, "count": count, "description": description}
 
 
