@@ -148,6 +148,7 @@ def test_video_along_an_orbit_with_the_cpu_preview(runs, tmp_path):
     run_a, _, _, source = runs
     _, pipeline, _, _ = eval_setup_any_run(run_a, test_mode="inference")
     model = pipeline.model.eval()
+    model.cpu_preview = True  # the viewer's CPU preview as the renderer
     means = source.means.double()
     cams = orbit_cameras(means.mean(0).float(), 3 * float(means.std(0).norm()), 4, 96, 64)
     assert cams.shape[0] == 4

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cagegs_ns.cage.edit import CageField, EditSession, LatestWins, frozen_rows
+from cagegs_ns.cage.edit import CageField, EditSession, LatestWins, frozen_rows, stored_weights
 from cagegs_ns.cage.template import icosphere
 from cagegs_ns.ops.deform import DeformSettings, compute_deformation
 from cagegs_ns.types import Cage
@@ -237,3 +237,48 @@ def test_latest_wins_reports_errors_and_keeps_working():
     assert latest.submit(v=1)
     assert isinstance(latest.last_error, RuntimeError)
     assert latest.submit(v=2) and latest.last_error is None and calls == [1, 2]
+
+
+def _fade(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A smooth fade along x (w = 1 for x < -0.2, 0 for x > 0.3, smoothstep between) and ∇w."""
+    t = ((0.3 - x[:, 0]) / 0.5).clamp(0, 1)
+    w = t * t * (3 - 2 * t)
+    dw = torch.where((t > 0) & (t < 1), 6 * t * (1 - t) * (-1 / 0.5), torch.zeros_like(t))
+    grad = torch.zeros_like(x)
+    grad[:, 0] = dw
+    return w, grad
+
+
+def _blend(x, means, jac, w, grad):
+    eye = torch.eye(3, dtype=x.dtype)
+    d = means - x
+    return x + w[:, None] * d, eye + w[:, None, None] * (jac - eye) + d[:, :, None] * grad[:, None, :]
+
+
+def test_faded_run_keeps_its_fade_for_any_edited_cage():
+    """A run written with a scene selection fades the map (w, ∇w); the fade is recovered from the
+    stored buffers and any edited cage gives the same fade of its own map, exactly."""
+    cage = _cage()
+    x = _points(600)
+    target = _edited(cage)
+    full = CageField(x, cage.verts, cage.faces, dtype=torch.float64)
+    means, jac = full.evaluate(target)
+    w, grad = _fade(x)
+    stored_m, stored_j = _blend(x, means, jac, w, grad)
+    stored_m[w == 0], stored_j[w == 0] = x[w == 0], torch.eye(3, dtype=torch.float64)
+    got = stored_weights(x.float(), stored_m.float(), stored_j.float(), full, target)
+    assert got is not None
+    rw, rg = got
+    assert torch.equal(rw[w == 1], torch.ones(int((w == 1).sum()), dtype=torch.float64))
+    assert torch.equal(rw[w == 0], torch.zeros(int((w == 0).sum()), dtype=torch.float64))
+    torch.testing.assert_close(rw, w, atol=1e-4, rtol=0)
+    torch.testing.assert_close(rg, grad, atol=5e-3, rtol=0)
+    faded = CageField(x, cage.verts, cage.faces, dtype=torch.float64, weights=(w, grad))
+    other = _edited(cage, seed=9, amount=0.2)
+    m2, j2 = faded.evaluate(other)
+    ref_m, ref_j = _blend(x, *full.evaluate(other), w, grad)
+    torch.testing.assert_close(m2, ref_m, atol=1e-10, rtol=0)
+    torch.testing.assert_close(j2, ref_j, atol=1e-9, rtol=0)
+    assert torch.equal(m2[w == 0], x[w == 0]) and int(faded.frozen.sum()) == int((w == 0).sum())
+    # a plain run (w = 1 everywhere) needs no fade
+    assert stored_weights(x.float(), means.float(), jac.float(), full, target) is None

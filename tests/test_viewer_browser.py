@@ -71,10 +71,12 @@ def browser_run(example_run, tmp_path_factory):
     config = write_run(example_run, root / "outputs", "scene", out, timestamp="run", extra_buffers=buffers,
                        interpolation=1.0)  # fmt: skip
     state_file = root / "state.json"
-    text = config.read_text()
-    assert "edit_state_file: null" in text and "edit_handle_size: 0.012" in text
-    text = text.replace("edit_state_file: null", f"edit_state_file: {state_file}")
-    config.write_text(text.replace("edit_handle_size: 0.012", f"edit_handle_size: {HANDLE_SIZE}"))
+    import yaml
+
+    trainer = yaml.load(config.read_text(), Loader=yaml.Loader)  # nerfstudio's own config format
+    trainer.pipeline.model.edit_state_file = state_file
+    trainer.pipeline.model.edit_handle_size = HANDLE_SIZE
+    config.write_text(yaml.dump(trainer))
     return config, state_file, splats, buffers
 
 
@@ -215,6 +217,15 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
         canvas.screenshot(path=str(path))
         return path
 
+    def changed_shot(name: str, ref: Path, threshold: float, timeout: float = 20.0) -> tuple[Path, float]:
+        """Screenshots until the picture differs from ``ref`` (the viewer re-renders asynchronously)."""
+        deadline = time.time() + timeout
+        while True:
+            path = shot(name)
+            diff = _diff(ref, path)
+            if diff > threshold or time.time() > deadline:
+                return path, diff
+
     s_start = shot("0_start")
     # -- the λ slider: a burst of 25 key presses (each one GUI message), then the server state
     thumb = _control(page, "Deformation λ", "[role=slider]")
@@ -229,19 +240,19 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
     expect = _expected_means(buffers, splats, 0.75).double()
     assert state["means_sum"] == pytest.approx(float(expect.sum()), rel=1e-5, abs=1e-3)
     np.testing.assert_allclose(state["means_first"], expect[0].numpy(), atol=1e-5)
-    s_lam = shot("1_lambda_0.75")
-    assert _diff(s_start, s_lam) > 0.002  # the cage drawn at λ moved (and, rendered, the splat)
+    s_lam, diff = changed_shot("1_lambda_0.75", s_start, 0.002)
+    assert diff > 0.002  # the cage drawn at λ moved (and, rendered, the splat)
     # -- the cage toggle: hidden cages change the picture; the render alone changes with λ
     _control(page, "Show cages").click()
     _wait_state(state_file, lambda s: not s["cages_shown"], what="cages hidden")
-    s_nocage_075 = shot("2_no_cages_0.75")
-    assert _diff(s_lam, s_nocage_075) > 0.002
+    s_nocage_075, diff = changed_shot("2_no_cages_0.75", s_lam, 0.002)
+    assert diff > 0.002
     thumb.focus()
     for _ in range(25):
         page.keyboard.press("ArrowRight")
     _wait_state(state_file, lambda s: abs(s["lambda"] - 1.0) < 1e-9, what="λ = 1")
-    s_nocage_1 = shot("3_no_cages_1.0")
-    assert _diff(s_nocage_075, s_nocage_1) > 0.0005, "the rendered image did not change with λ"
+    s_nocage_1, diff = changed_shot("3_no_cages_1.0", s_nocage_075, 0.0005)
+    assert diff > 0.0005, "the rendered image did not change with λ"
     _control(page, "Show cages").click()
     _wait_state(state_file, lambda s: s["cages_shown"], what="cages shown")
     # -- editing: handles on, click a vertex in the canvas, drag the gizmo
@@ -270,8 +281,8 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
         break
     assert chosen is not None and len(chosen) == 1, "clicking vertex handles selected nothing"
     k = chosen[0]
-    s_selected = shot("5_selected")
-    assert _diff(s_edit, s_selected) > 0.0002  # the selected handle is yellow, the gizmo is shown
+    s_selected, diff = changed_shot("5_selected", s_edit, 0.0002)
+    assert diff > 0.0002  # the selected handle is yellow, the gizmo is shown
     before = np.asarray(state["deformed_verts"])
     means_before = state["means_sum"]
     # the gizmo: an arrow per axis from the pivot; grab the one whose tip is clearest of other handles
@@ -315,8 +326,8 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
     others = np.delete(np.arange(len(after)), k)
     np.testing.assert_allclose(after[others], before[others], atol=1e-6)
     assert state["means_sum"] != pytest.approx(means_before, abs=1e-6)
-    s_dragged = shot("6_dragged")
-    assert _diff(s_selected, s_dragged) > 0.0005  # the cage wireframe and the handle moved
+    s_dragged, diff = changed_shot("6_dragged", s_selected, 0.0005)
+    assert diff > 0.0005  # the cage wireframe and the handle moved
     # -- undo from the page
     page.get_by_role("button", name="Undo edit").click()
     state = _wait_state(

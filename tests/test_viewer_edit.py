@@ -367,6 +367,7 @@ def test_cpu_preview_renders_points_and_changes_with_edits(manual_run):
     config, _, _, _, _ = manual_run
     model = _load(config)
     model.eval()
+    model.cpu_preview = True  # what the viewer sets up (elsewhere a CPU render fails as in splatfacto)
     c2w = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4.0]])[None]
     cam = Cameras(camera_to_worlds=c2w, fx=200.0, fy=200.0, cx=100.0, cy=80.0, width=200, height=160)
     out = model.get_outputs_for_camera(cam)

@@ -47,6 +47,9 @@ class CageField:
     those three); then :meth:`evaluate` gives μ' and J of any cage with the source's faces by one
     matmul. Rows of ``frozen`` Gaussians are zero, so they keep μ' = μ and J = I exactly (Gaussians a
     run did not deform: outside its selection, or outside the cage with ``--outside keep``).
+    ``weights`` = (w [N], ∇w [N, 3]) fades the map as a scene selection does: μ'' = x + w·(μ' − x),
+    J'' = I + w·(J − I) + (μ' − x)·∇wᵀ, which is still linear in the cage (φ → w·φ,
+    ∇φ → w·∇φ + ∇w·φ); w = 0 with ∇w = 0 freezes a Gaussian like ``frozen``.
 
     Args:
         means: [N, 3] source centres (any float dtype; the field is computed in float64).
@@ -57,6 +60,7 @@ class CageField:
         frozen: optional [N] bool mask of Gaussians that never move.
         position_only: store no gradient (J = I everywhere): runs written with ``--covariance keep``.
         backend: Jacobian backend of the build (``"auto"``, ``"native"`` or ``"torch"``).
+        weights: optional (w, ∇w) fade of the map per Gaussian (see above; :func:`stored_weights`).
     """
 
     def __init__(
@@ -68,6 +72,7 @@ class CageField:
         frozen: Optional[Tensor] = None,
         position_only: bool = False,
         backend: str = "auto",
+        weights: Optional[tuple[Tensor, Tensor]] = None,
     ) -> None:
         device = means.device
         n, v = int(means.shape[0]), int(source_verts.shape[0])
@@ -91,13 +96,18 @@ class CageField:
                     grad = jac[:, axis, :].clone()
                     grad[:, axis] -= 1.0
                     basis[:, 1:, vert] = (grad / scale).to(dtype)
+        self.frozen = torch.zeros(n, dtype=torch.bool, device=device)
+        if weights is not None:
+            w, grad = (t.detach().to(device=device, dtype=torch.float64) for t in weights)
+            phi = basis[:, 0].to(torch.float64)
+            if not self.position_only:
+                grads = basis[:, 1:].to(torch.float64) * w[:, None, None] + grad[:, :, None] * phi[:, None, :]
+                basis[:, 1:] = grads.to(dtype)
+            basis[:, 0] = (phi * w[:, None]).to(dtype)
+            self.frozen = (w == 0) & (grad == 0).all(-1)
         if frozen is not None:
-            basis[frozen.to(device=device, dtype=torch.bool)] = 0
-        self.frozen = (
-            frozen.to(device=device, dtype=torch.bool).clone()
-            if frozen is not None
-            else torch.zeros(n, dtype=torch.bool, device=device)
-        )
+            self.frozen = self.frozen | frozen.to(device=device, dtype=torch.bool)
+        basis[self.frozen] = 0
         self._basis = basis.view(n * 4, v)
         self._eye = torch.eye(3, dtype=dtype, device=device)
 
@@ -194,6 +204,64 @@ def frozen_rows(
     if not field_.position_only:
         moves = moves | ((jac.to(jacobian.dtype) - eye).abs().amax((-1, -2)) > 1e-5)
     return identity & moves
+
+
+def stored_weights(
+    source_means: Tensor, deformed_means: Tensor, jacobian: Tensor, field_: CageField, verts: Tensor
+) -> Optional[tuple[Tensor, Tensor]]:
+    """The fade (w, ∇w) of a stored deformation relative to the plain cage map of its cage, or None.
+
+    A run written with a scene selection stores μ'' = x + w·(μ' − x) and J'' = I + w·(J − I) +
+    (μ' − x)·∇wᵀ, with w = 1 inside the object, 0 outside it and a smooth fade between; a run without
+    one stores the plain map (w = 1) and, for Gaussians it kept, the identity (w = 0). Both w and ∇w
+    follow from the stored and the recomputed map: w = ⟨μ'' − x, μ' − x⟩ / |μ' − x|², and the rank-one
+    rest of J'' − I − w·(J − I) is (μ' − x)·∇wᵀ. Gaussians where the stored map equals the plain one
+    (to float32 accuracy) get w = 1, ∇w = 0 exactly; those stored as the identity while the map moves
+    them get w = 0, ∇w = 0.
+
+    Args:
+        source_means: [N, 3] stored source centres.
+        deformed_means: [N, 3] stored μ'' at λ = 1.
+        jacobian: [N, 3, 3] stored J'' at λ = 1.
+        field_: the cage field of the source centres (built without ``weights`` or ``frozen``).
+        verts: [V, 3] the stored deformed cage.
+
+    Returns:
+        (w [N], ∇w [N, 3]) in float64, or None when every Gaussian has w = 1 (nothing to fade).
+    """
+    f64 = torch.float64
+    x = source_means.to(f64)
+    d_st, j_st = deformed_means.to(f64) - x, jacobian.to(f64)
+    means, jac = field_.evaluate(verts)
+    d, j_map = means.to(f64) - x, jac.to(f64)
+    eye = torch.eye(3, dtype=f64, device=x.device)
+    scale = float((field_.source_verts.amax(0) - field_.source_verts.amin(0)).norm())
+    tol = 1e-5 * max(scale, 1e-12)
+    same = ((d_st - d).abs().amax(-1) <= tol) & ((j_st - j_map).abs().amax((-1, -2)) <= 1e-4)
+    if field_.position_only:
+        same = (d_st - d).abs().amax(-1) <= tol
+    if bool(same.all()):
+        return None
+    w = torch.ones(x.shape[0], dtype=f64, device=x.device)
+    grad = torch.zeros_like(x)
+    rest = ~same
+    dd = (d[rest] * d[rest]).sum(-1)
+    moved = dd > tol * tol
+    w_rest = torch.where(moved, (d_st[rest] * d[rest]).sum(-1) / dd.clamp(min=1e-300), torch.zeros_like(dd))
+    if not field_.position_only:
+        a, b = j_st[rest] - eye, j_map[rest] - eye
+        bb = (b * b).sum((-1, -2))
+        from_j = (a * b).sum((-1, -2)) / bb.clamp(min=1e-300)
+        w_rest = torch.where(moved, w_rest, torch.where(bb > 1e-12, from_j, torch.zeros_like(bb)))
+        resid = a - w_rest[:, None, None] * b
+        g_rest = torch.einsum("nij,ni->nj", resid, d[rest]) / dd.clamp(min=1e-300)[:, None]
+        grad[rest] = torch.where(moved[:, None], g_rest, torch.zeros_like(g_rest))
+    w[rest] = w_rest
+    identity = (deformed_means == source_means).all(-1) & (jacobian == eye.to(jacobian.dtype)).all(-1).all(-1)
+    kill = identity & rest
+    w[kill] = 0
+    grad[kill] = 0
+    return w, grad
 
 
 # ---------------------------------------------------------------------- the edit session

@@ -130,18 +130,18 @@ def load_run_deformation(config_path: Path, device: torch.device) -> RunDeformat
 
 
 def run_field(run: RunDeformation) -> Any:
-    """The float64 `CageField` of the run's source Gaussians, with the Gaussians the run kept fixed
-    (outside its selection, or outside the cage with --outside keep) frozen."""
-    from cagegs_ns.cage.edit import CageField, frozen_rows
+    """The float64 `CageField` of the run's source Gaussians, faded as the run's stored deformation is
+    (Gaussians outside its selection, or outside the cage with --outside keep, stay fixed)."""
+    from cagegs_ns.cage.edit import CageField, stored_weights
 
     cage = run.source_cage
     means = run.source.means
     full = CageField(means, cage.verts, cage.faces, dtype=torch.float64, position_only=run.position_only)
-    frozen = frozen_rows(means, run.deformed_means, run.jacobian, full, run.deformed_verts)
-    if not bool(frozen.any()):
+    weights = stored_weights(means, run.deformed_means, run.jacobian, full, run.deformed_verts)
+    if weights is None:
         return full
     return CageField(
-        means, cage.verts, cage.faces, dtype=torch.float64, frozen=frozen, position_only=run.position_only
+        means, cage.verts, cage.faces, dtype=torch.float64, position_only=run.position_only, weights=weights
     )
 
 

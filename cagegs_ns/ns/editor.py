@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cagegs_ns.cage.edit import CageField, EditSession, frozen_rows
+from cagegs_ns.cage.edit import CageField, EditSession, stored_weights
 
 SH_C0 = 0.28209479177387814
 
@@ -55,6 +55,7 @@ class CageEditor:
         self.fold_verts: List[int] = []
         self.applied_verts: np.ndarray = start.copy()
         self._frozen_count = 0
+        self.faded_count = 0
 
     @property
     def frozen_count(self) -> int:
@@ -78,18 +79,20 @@ class CageEditor:
             (m.cage_deformed_means == means).all()
         )
         full = CageField(means, m.cage_source_verts, m.cage_faces, dtype=dtype, position_only=position_only)
-        frozen = frozen_rows(means, m.cage_deformed_means, m.cage_jacobian, full, m.cage_deformed_verts)
-        self._frozen_count = int(frozen.sum())
-        if self._frozen_count:
-            full = CageField(
-                means,
-                m.cage_source_verts,
-                m.cage_faces,
-                dtype=dtype,
-                frozen=frozen,
-                position_only=position_only,
-            )
-        return full
+        weights = stored_weights(means, m.cage_deformed_means, m.cage_jacobian, full, m.cage_deformed_verts)
+        if weights is None:
+            return full
+        field_ = CageField(
+            means,
+            m.cage_source_verts,
+            m.cage_faces,
+            dtype=dtype,
+            position_only=position_only,
+            weights=weights,
+        )
+        self._frozen_count = int(field_.frozen.sum())
+        self.faded_count = int(((weights[0] != 0) & (weights[0] != 1)).sum())
+        return field_
 
     def apply_verts(self, verts: np.ndarray, lam: float) -> None:
         """Write the deformation onto cage ``verts`` into the model's λ = 1 buffers; count folds at λ."""

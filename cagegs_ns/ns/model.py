@@ -47,7 +47,7 @@ from nerfstudio.viewer.viewer_elements import (
 from torch import Tensor
 
 from cagegs_ns.cage.edit import LatestWins
-from cagegs_ns.types import CAGE_BUFFERS, PER_GAUSSIAN_BUFFERS, Splats
+from cagegs_ns.types import CAGE_BUFFERS, PER_GAUSSIAN_BUFFERS, SELECTION_BUFFERS, Splats
 
 SLIDER_NAME = "Deformation λ"
 SHOW_CAGES_NAME = "Show cages"
@@ -164,6 +164,7 @@ class CageGSModel(SplatfactoModel):
         self._tls = threading.local()
         self._updates = LatestWins(self._apply_state, {"lam": self._lambda, "verts": None})
         self.selection_box: Optional[Dict[str, Tensor]] = None
+        self.cpu_preview = False  # the viewer turns it on
         hooked = self._gui_hook
         self.edit_checkbox = ViewerCheckbox(
             EDIT_NAME, default_value=False, cb_hook=hooked(self._on_edit_toggle),
@@ -243,9 +244,9 @@ class CageGSModel(SplatfactoModel):
         """
         state = dict
         self.selection_box = None
-        for key in [k for k in self._buffers if k.startswith(SELECTION_BOX_PREFIX)]:
+        for key in [k for k in self._buffers if k in SELECTION_BUFFERS]:
             del self._buffers[key]
-        for key in [k for k in state if k.startswith(SELECTION_BOX_PREFIX)]:
+        for key in [k for k in state if k in SELECTION_BUFFERS]:
             value = torch.as_tensor(state.pop(key)).detach().to(device=self.device, dtype=torch.float32)
             self.register_buffer(key, value, persistent=True)
             self.selection_box = {**(self.selection_box or {}), key[len(SELECTION_BOX_PREFIX) :]: value}
@@ -576,8 +577,10 @@ class CageGSModel(SplatfactoModel):
     # ------------------------------------------------------------------ rendering
 
     def get_outputs(self, camera: Any) -> Dict[str, Any]:  # type: ignore[override]
-        """Splatfacto's rendering; where gsplat cannot run (no CUDA) a preview of the centres."""
-        if self.device.type != "cuda" and not self.training:
+        """Splatfacto's rendering; in the viewer without CUDA (gsplat cannot run) a preview of the
+        centres (`cpu_preview`, set when the viewer is set up; elsewhere a CPU render fails as in
+        splatfacto)."""
+        if self.cpu_preview and self.device.type != "cuda" and not self.training:
             from cagegs_ns.ns.editor import preview_outputs
 
             return preview_outputs(self, camera)
@@ -609,6 +612,7 @@ class CageGSModel(SplatfactoModel):
             self.run_dir = Path(log_filename).parent
         self._viewer = viewer
         self._viewer_lock = getattr(viewer, "train_lock", None)
+        self.cpu_preview = True
         server = self._viser_server()
         if server is not None:
             from nerfstudio.viewer.viewer import VISER_NERFSTUDIO_SCALE_RATIO
