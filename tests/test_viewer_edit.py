@@ -310,6 +310,15 @@ def test_selection_box_buffers_load_travel_and_are_drawn(manual_run, tmp_path):
         assert model._scene._handles[6].position[1] == pytest.approx(
             float(model.cage_deformed_verts[6, 1]) * 10
         )
+        # a folding drag: the offending vertex's handle turns red and the status says so
+        from cagegs_ns.ns.editor import FOLD_COLOR, SELECTED_COLOR
+
+        assert model._scene._colors[6] == SELECTED_COLOR
+        centre = model.cage_source_verts.double().mean(0).cpu().numpy()
+        model._scene.on_drag(pivot + 2.5 * (centre - pivot), np.array([1.0, 0, 0, 0]))
+        _settle(model)
+        assert model.editor.folds > 0 and 6 in model.editor.fold_verts
+        assert model._scene._colors[6] == FOLD_COLOR and "FOLDED" in model.status_text.value
     finally:
         viewer.viser_server.stop()
 
