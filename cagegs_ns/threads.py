@@ -12,10 +12,9 @@ learning every few steps) from the other runnable threads at that instant, so a 
 beside ours later is met too. A given count is never changed: results are bitwise reproducible at
 a fixed count, and only there (the order of parallel sums depends on the count).
 
-Why it matters: cage learning runs thousands of small parallel regions a step, and each one waits
-for its slowest thread. On cores that another process also uses, a thread that is switched out
-holds up all the others, so two threads on two shared cores can be an order of magnitude slower
-than one; one thread is only slightly slower than two on an idle machine.
+Why it matters: cage learning runs many small parallel regions a step, and each one waits for its
+slowest thread. On cores that another process also uses, a thread that is switched out holds up
+all the others, so two threads on two shared cores can be an order of magnitude slower than one.
 """
 
 from __future__ import annotations
