@@ -108,7 +108,7 @@ def bench(n: int, device: torch.device, paths: list[str], repeats: int) -> dict:
             graph = FastDeformGraph(splats, deformed, jac)
         edits = _edits(cage, repeats + 1)
 
-        def update(verts: torch.Tensor) -> None:
+        def update(verts: torch.Tensor, graph=graph, path=path) -> None:
             field.evaluate(verts, out_means=deformed, out_jacobian=jac)
             field.folds(jac, verts)  # det J <= 0 count (one host sync)
             if graph is not None:

@@ -479,3 +479,23 @@ def test_printed_commands_are_whole_lines_and_quiet(example_run, affine_cages, t
     assert f"ns-viewer --load-config {config}" in lines, proc.stdout
     assert f"ns-export gaussian-splat --load-config {config} --output-dir {config.parent / 'export'}" in lines
     assert "Warning" not in proc.stderr and "warn(" not in proc.stderr, proc.stderr
+
+
+def test_deform_writes_nothing_into_home(example_run, affine_cages, tmp_path):
+    """A run (its report PNG draws with matplotlib) leaves the user's HOME as it was."""
+    src_cage, dst_cage, _, _, _ = affine_cages
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME")
+    }
+    env.update(HOME=str(home), CAGEGS_CACHE=str(tmp_path / "cache"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "cagegs_ns.cli.deform", "--load-config", str(example_run), "--source-cage",
+         str(src_cage), "--deformed-cage", str(dst_cage), "--output-dir", str(tmp_path / "runs"),
+         "--device", "cpu"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (tmp_path / "runs").rglob("deform_report.png"))
+    assert list(home.rglob("*")) == []

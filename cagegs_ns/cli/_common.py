@@ -8,11 +8,17 @@ from collections.abc import Callable
 from rich.console import Console
 from rich.markup import escape
 
+from cagegs_ns.io.cache_dirs import keep_tool_caches_private
+
 CONSOLE = Console(stderr=True)
 
 
 def run_cli(fn: Callable[[], int | None], verbose: bool = False) -> int:
-    """Runs ``fn``; known input errors become ``error: ...`` and exit code 2 (1 for others)."""
+    """Runs ``fn``; known input errors become ``error: ...`` and exit code 2 (1 for others).
+
+    Every command keeps other tools' caches out of the user's home first (``keep_tool_caches_private``).
+    """
+    keep_tool_caches_private()
     try:
         rc = fn()
         return int(rc or 0)

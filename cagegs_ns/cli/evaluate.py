@@ -98,9 +98,6 @@ class EvalCommand:
     def main(self) -> int:
         from rich.console import Console
 
-        from cagegs_ns.io.cache_dirs import keep_tool_caches_private
-
-        keep_tool_caches_private()
         results = evaluate(self)
         out = self.output_json or Path(self.load_config).parent / "eval.json"
         _write_json(out, results)

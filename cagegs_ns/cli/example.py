@@ -43,9 +43,6 @@ class ExampleCommand:
     """Show full tracebacks on errors."""
 
     def main(self) -> int:
-        from cagegs_ns.io.cache_dirs import keep_tool_caches_private
-
-        keep_tool_caches_private()
         import trimesh  # noqa: F401  (fail early with a clear message if missing)
 
         from cagegs_ns.cli.deform import run_and_report
