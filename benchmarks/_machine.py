@@ -49,3 +49,19 @@ def machine_slug(device: torch.device | str) -> str:
     device = torch.device(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu-{cpu_model()}"
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def portable_command(argv: list[str] | str) -> str:
+    """A command line as a result file records it: the interpreter as ``python``, paths inside the
+    repository relative to it, temporary folders as ``TMP``, so it names no folder of the machine
+    that ran it."""
+    import shlex
+    import sys
+    import tempfile
+
+    text = argv if isinstance(argv, str) else shlex.join(argv)
+    repo = str(Path(__file__).resolve().parents[1])
+    text = re.sub(r"\S*/(?:\.venv|venv)/bin/(python3?|ns-[\w-]+)\b", r"\1", text)
+    text = text.replace(sys.executable, "python").replace(repo + "/", "").replace(repo, ".")
+    text = re.sub(r"(?<!\S)/\S*/(benchmarks/\S+)", r"\1", text)  # the same scripts in another checkout
+    return re.sub(re.escape(tempfile.gettempdir()) + r"/[\w.-]+", "TMP", text)

@@ -193,6 +193,8 @@ def case_command(
 
 
 def run_case(cmd: list[str], env: dict, base: dict, timeout: float, importtime: bool) -> dict:
+    from _machine import portable_command
+
     out_ply = next((cmd[i + 1] for i, a in enumerate(cmd) if a == "--output-ply"), None)
     runs_dir = next((cmd[i + 1] for i, a in enumerate(cmd) if a == "--output-dir"), None)
     _clear(runs_dir, out_ply)
@@ -202,7 +204,7 @@ def run_case(cmd: list[str], env: dict, base: dict, timeout: float, importtime: 
     interpreter, imports = start_times(res.stderr, launch)
     stages, stage_total = parse_timings(res.stdout + res.stderr)
     row = {
-        "command": shlex.join(cmd),
+        "command": portable_command(cmd),
         "run_as": "the console script's entry point under python -c (same call), timed from launch",
         "wall_s": wall,
         "load_average_before": load,
@@ -257,7 +259,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
 
-    from _machine import machine_info, machine_slug
+    from _machine import machine_info, machine_slug, portable_command
 
     env = child_env(args.threads)
     tmp = args.work_dir or Path(tempfile.mkdtemp(prefix="cagegs_bench_cli_"))
@@ -305,7 +307,7 @@ def main() -> None:
     payload = {
         "machine": info,
         "device": args.device,
-        "command": shlex.join([sys.executable, *sys.argv]),
+        "command": portable_command([sys.executable, *sys.argv]),
         "omp_num_threads": args.threads,
         "baselines": base,
         "rows": rows,

@@ -95,13 +95,13 @@ def main() -> None:
     print(f"{'total_since_interpreter_start':32s} {phases['total_since_interpreter_start']:8.3f} s")
 
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from _machine import machine_info, machine_slug
+    from _machine import machine_info, machine_slug, portable_command
 
     out = args.out or REPO / "benchmarks" / "results" / f"cold_start_{machine_slug(args.device)}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "machine": machine_info(args.device),
-        "command": " ".join([sys.executable, *sys.argv]),
+        "command": portable_command([sys.executable, *sys.argv]),
         "device": args.device,
         "num_gaussians": args.n,
         "threads": threads,

@@ -152,7 +152,7 @@ def main() -> None:
     import tempfile
 
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from _machine import machine_info, machine_slug
+    from _machine import machine_info, machine_slug, portable_command
 
     tmp = tempfile.mkdtemp(prefix="cagegs_contention_")
     env = dict(os.environ)
@@ -165,7 +165,7 @@ def main() -> None:
             "--num", str(args.num), "--samples", str(args.samples),
             "--steps", str(args.steps), "--refine-steps", str(args.refine_steps),
         ]  # fmt: skip
-        row: dict = {"threads_requested": threads, "command": " ".join(cmd)}
+        row: dict = {"threads_requested": threads, "command": portable_command(cmd)}
         if not args.skip_quiet:
             row["quiet"] = _run_job(cmd, env, args.job_max_s)
             print(f"threads={threads:>4} quiet  {_fmt(row['quiet'])}", flush=True)
@@ -189,7 +189,7 @@ def main() -> None:
             except subprocess.TimeoutExpired:
                 competitor.kill()
                 competitor.wait()
-        row["competitor_command"] = (
+        row["competitor_command"] = portable_command(
             f"{sys.executable} -c <competitor> {args.competitor_threads} {args.competitor_max_s}"
         )
         print(f"threads={threads:>4} loaded {_fmt(row['loaded'])}", flush=True)
@@ -207,7 +207,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "machine": info,
-        "command": " ".join([sys.executable, *sys.argv]),
+        "command": portable_command([sys.executable, *sys.argv]),
         "job": {
             "source": f"procedural example, {args.num} Gaussians, SH degree 3",
             "learning_steps": [args.steps, args.refine_steps],

@@ -57,7 +57,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
 
-    from _machine import machine_info, machine_slug
+    from _machine import machine_info, machine_slug, portable_command
 
     env = bench_cli.child_env(args.threads)
     tmp = args.work_dir or Path(tempfile.mkdtemp(prefix="cagegs_bench_paper_"))
@@ -85,7 +85,7 @@ def main() -> None:
     payload = {
         "machine": info,
         "device": args.device,
-        "command": shlex.join([sys.executable, *sys.argv]),
+        "command": portable_command([sys.executable, *sys.argv]),
         "num_gaussians": args.n,
         "paper_flags": flags,
         "paper_reported_s": PAPER_REPORTED_S,

@@ -43,7 +43,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import torch
-    from _machine import load_average, machine_info, machine_slug
+    from _machine import load_average, machine_info, machine_slug, portable_command
 
     from cagegs_ns import Job, Output, Runtime, Source, Target, run
 
@@ -97,7 +97,7 @@ def main() -> None:
     payload = {
         "machine": info,
         "device": args.device,
-        "command": " ".join([sys.executable, *sys.argv]),
+        "command": portable_command([sys.executable, *sys.argv]),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "rows": rows,
         "cold_s": rows[0]["wall_s"],
