@@ -157,7 +157,11 @@ def test_viewer_in_a_browser(browser_run, tmp_path):
     config, state_file, splats, buffers = browser_run
     cuda = torch.cuda.is_available()
     port = _free_port()
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # stock ns-viewer as a user starts it: without the matplotlib folder our own commands give
+    # themselves (run in-process by earlier tests, which leaves it in os.environ; a fresh one makes
+    # the viewer rebuild matplotlib's font cache while it should be drawing)
+    env = {k: v for k, v in os.environ.items() if k != "MPLCONFIGDIR"}
+    env["OMP_NUM_THREADS"] = "1"
     if not cuda:
         env["CUDA_VISIBLE_DEVICES"] = ""
     log_path = tmp_path / "viewer.log"
@@ -217,14 +221,23 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
         canvas.screenshot(path=str(path))
         return path
 
-    def changed_shot(name: str, ref: Path, threshold: float, timeout: float = 20.0) -> tuple[Path, float]:
-        """Screenshots until the picture differs from ``ref`` (the viewer re-renders asynchronously)."""
+    def changed_shot(name: str, ref: Path, threshold: float, timeout: float = 30.0) -> tuple[Path, float]:
+        """Screenshots until the picture differs from ``ref`` (the viewer re-renders asynchronously).
+
+        Headless Chromium does not always repaint the scene's canvas for a scene message alone; after
+        a few unchanged shots the mouse is moved over an empty corner of the canvas (as a user's
+        pointer would), which makes the page draw its next frame without changing the scene."""
         deadline = time.time() + timeout
+        tries = 0
         while True:
             path = shot(name)
             diff = _diff(ref, path)
             if diff > threshold or time.time() > deadline:
                 return path, diff
+            tries += 1
+            if tries % 3 == 0:
+                x, y = box["x"] + 4 + tries % 2, box["y"] + 4
+                page.mouse.move(x, y)
 
     s_start = shot("0_start")
     # -- the λ slider: a burst of 25 key presses (each one GUI message), then the server state
