@@ -5,7 +5,7 @@ of them) in a fresh process, once on the machine as it is ("quiet") and once bes
 PyTorch process with ``--competitor-threads`` intra-op threads ("loaded"), for each ``--threads``
 setting (``auto`` = ``configure_threads(None)``; a number is used as given). The competitor stops
 itself after ``--competitor-max-s`` and is stopped by the benchmark when the job ends. It runs in a
-session of its own by default, as a job started from another terminal would: where the kernel
+new process session by default, as a job started from another terminal would: where the kernel
 shares CPU time between sessions first (Linux autogroup), one started in the job's own session
 (``--competitor-session same``) takes its CPU time out of the job's share. Prints both
 wall clocks and their ratio; writes ``benchmarks/results/contention_<machine>.json`` with the
@@ -136,7 +136,7 @@ def main() -> None:
         "--competitor-session",
         choices=["new", "same"],
         default="new",
-        help="start the competitor in a session of its own (a job started elsewhere) or in this one",
+        help="start the competitor in a new process session (a job started elsewhere) or in this one",
     )
     ap.add_argument("--job-max-s", type=float, default=900.0, help="a job running longer is stopped")
     ap.add_argument("--skip-quiet", action="store_true")

@@ -964,6 +964,13 @@ def deform(
     if n_out:
         verb = "kept as they are" if settings.outside == "keep" else "deformed by extrapolation"
         notes.append(f"{n_out:,} of {n:,} Gaussians lie outside the source cage ({verb}; --outside)")
+    notes += _fold_and_nonfinite_notes(stats)
+    return DeformResult(out.to("cpu"), field_, settings, stats, notes)
+
+
+def _fold_and_nonfinite_notes(stats: dict[str, Any]) -> list[str]:
+    """The warnings of a deformation's statistics: folded Gaussians (det J <= 0), non-finite inputs."""
+    notes = []
     if stats.get("det_nonpositive", 0):
         notes.append(
             f"{stats['det_nonpositive']:,} Gaussians have det J <= 0: the deformed cage folds over itself "
@@ -973,7 +980,7 @@ def deform(
         notes.append(
             f"{stats['nonfinite_inputs']:,} Gaussians had NaN/inf parameters in the source and were left untouched"
         )
-    return DeformResult(out.to("cpu"), field_, settings, stats, notes)
+    return notes
 
 
 def deform_in_scene(
@@ -1022,15 +1029,7 @@ def deform_in_scene(
         notes.append(
             f"{n_out:,} of the object's {stats['num_deformed']:,} Gaussians lie outside the source cage ({verb}; --outside)"
         )
-    if stats.get("det_nonpositive", 0):
-        notes.append(
-            f"{stats['det_nonpositive']:,} Gaussians have det J <= 0: the deformed cage folds over itself "
-            "there (inverted cage)"
-        )
-    if stats.get("nonfinite_inputs", 0):
-        notes.append(
-            f"{stats['nonfinite_inputs']:,} Gaussians had NaN/inf parameters in the source and were left untouched"
-        )
+    notes += _fold_and_nonfinite_notes(stats)
     stats["num_outside"] = n_out
     return DeformResult(out.splats.to("cpu"), field_, settings, stats, notes), added
 

@@ -8,11 +8,9 @@ x -> A·x + b, so the expected Gaussians at any λ follow in closed form: μ(λ)
 
 from __future__ import annotations
 
-import http.client
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _net import free_port, http_ok
 from _reference import covariance as _covariance
 from _reference import polar_rotation as _polar
 
@@ -143,23 +142,6 @@ def _load(config_path: Path):
 
     _, pipeline, _, _ = eval_setup(config_path, test_mode="inference")
     return pipeline
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _http_ok(port: int) -> bool:
-    try:
-        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-        conn.request("GET", "/")
-        ok = conn.getresponse().status == 200
-        conn.close()
-        return ok
-    except OSError:
-        return False
 
 
 def _env() -> dict[str, str]:
@@ -373,7 +355,7 @@ def test_viewer_installs_controls_draws_cages_and_writes_run(cage_run, tmp_path)
     config, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     model = pipeline.model
     config.viewer.websocket_host = "127.0.0.1"
-    config.viewer.websocket_port = _free_port()
+    config.viewer.websocket_port = free_port()
     viewer = Viewer(
         config.viewer,
         log_filename=config.get_base_dir() / config.viewer.relative_log_filename,
@@ -453,7 +435,7 @@ def test_ns_export_gaussian_splat_equals_checkpoint(cage_run, tmp_path):
 @pytest.mark.slow
 def test_ns_viewer_starts_and_answers_on_its_port(cage_run, tmp_path):
     config_path, _, _, _ = cage_run
-    port = _free_port()
+    port = free_port()
     log = open(tmp_path / "viewer.log", "wb")
     proc = subprocess.Popen(
         [str(BIN / "ns-viewer"), "--load-config", str(config_path)]
@@ -467,7 +449,7 @@ def test_ns_viewer_starts_and_answers_on_its_port(cage_run, tmp_path):
         deadline = time.time() + 90
         ok = False
         while time.time() < deadline and proc.poll() is None:
-            if _http_ok(port):
+            if http_ok(port):
                 ok = True
                 break
             time.sleep(0.5)

@@ -10,13 +10,11 @@ viewer shows the Gaussian centres as points (gsplat needs CUDA) and says so in t
 
 from __future__ import annotations
 
-import http.client
 import json
 import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _net import free_port, http_ok
 
 pytest.importorskip("nerfstudio")
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -78,23 +77,6 @@ def browser_run(example_run, tmp_path_factory):
     trainer.pipeline.model.edit_handle_size = HANDLE_SIZE
     config.write_text(yaml.dump(trainer))
     return config, state_file, splats, buffers
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _http_ok(port: int) -> bool:
-    try:
-        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-        conn.request("GET", "/")
-        ok = conn.getresponse().status == 200
-        conn.close()
-        return ok
-    except OSError:
-        return False
 
 
 def _read_state(path: Path) -> dict:
@@ -156,7 +138,7 @@ def _control(page, label: str, css: str = ""):
 def test_viewer_in_a_browser(browser_run, tmp_path):
     config, state_file, splats, buffers = browser_run
     cuda = torch.cuda.is_available()
-    port = _free_port()
+    port = free_port()
     # stock ns-viewer as a user starts it: without the matplotlib folder our own commands give
     # themselves (run in-process by earlier tests, which leaves it in os.environ; a fresh one makes
     # the viewer rebuild matplotlib's font cache while it should be drawing)
@@ -176,9 +158,9 @@ def test_viewer_in_a_browser(browser_run, tmp_path):
     print(f"\nbrowser test screenshots: {shots}")
     try:
         deadline = time.time() + 75
-        while time.time() < deadline and proc.poll() is None and not _http_ok(port):
+        while time.time() < deadline and proc.poll() is None and not http_ok(port):
             time.sleep(0.5)
-        assert _http_ok(port), log_path.read_text(errors="replace")[-3000:]
+        assert http_ok(port), log_path.read_text(errors="replace")[-3000:]
         with sync_api.sync_playwright() as pw:
             browser = pw.chromium.launch(
                 executable_path=CHROMIUM,
