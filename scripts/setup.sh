@@ -35,4 +35,8 @@ fi
 "$VENV/bin/python" -m pip install -q -e ".[dev]"
 # Playwright for Python (in the dev extra): it drives the system Chromium, no browser download.
 "$VENV/bin/python" -m pip install -q "playwright>=1.40"
+# viser (ns-viewer's web client) builds its client on the first viewer start after an install
+# (yarn, from the npm registry); do it now rather than while the first viewer is starting.
+"$VENV/bin/python" -c "from viser import _client_autobuild as b; b.ensure_client_is_built()" >/dev/null ||
+  echo "warning: could not build viser's web client; ns-viewer will try again when it starts" >&2
 echo "set-up done: $VENV"

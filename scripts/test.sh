@@ -7,7 +7,4 @@ bash scripts/setup.sh
 # a random-weight stub in the repository's own private folder (never the user's torch cache).
 export TORCH_HOME=$PWD/.cache/torch_home
 .venv/bin/python -m cagegs_ns.offline_weights "$TORCH_HOME"
-# The real-browser test of the viewer runs in a pytest process of its own: after the rest of the
-# suite in the same process, the viewer it starts does not repaint (cause not found yet).
-.venv/bin/python -m pytest tests -q -rs --deselect tests/test_viewer_browser.py::test_viewer_in_a_browser "$@"
-.venv/bin/python -m pytest tests/test_viewer_browser.py -q -rs
+.venv/bin/python -m pytest tests -q -rs "$@"
