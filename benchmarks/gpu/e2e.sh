@@ -14,12 +14,12 @@
 set -uo pipefail
 [ $# -ge 1 ] || { echo "usage: $0 OUT_DIR" >&2; exit 2; }
 cd "$(dirname "$0")/../.."
-OUT=$(mkdir -p "$1" && cd "$1" && pwd)
+OUT_DIR=$(mkdir -p "$1" && cd "$1" && pwd)
 D=${DATA_DIR:-data}
 W=${WORK_DIR:-/tmp/cagegs_e2e}
 RUNS=$W/runs
 T0=$(date +%s)
-LOG=$OUT/e2e_log.txt
+LOG=$OUT_DIR/e2e_log.txt
 say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
 mkdir -p "$W"
 
@@ -34,7 +34,7 @@ if ! ls "$RUNS/lego/splatfacto/src/nerfstudio_models/"step-*.ckpt > /dev/null 2>
     blender-data --data "$D/multiview/lego" > "$W/train.log" 2>&1
   tail -n 3 "$W/train.log" | tee -a "$LOG"
 fi
-[ -f "$SRC" ] || { say "training failed (see $W/train.log)"; cp "$W/train.log" "$OUT/"; exit 1; }
+[ -f "$SRC" ] || { say "training failed (see $W/train.log)"; cp "$W/train.log" "$OUT_DIR/"; exit 1; }
 say "trained"
 
 K=$W/known
@@ -53,24 +53,24 @@ dfm "${L[@]}" --target "$K/known_target.npy" --timestamp learned
 dfm "${L[@]}" --target "$D/meshes/car/libigl_truck_shrec09.obj" --target-up y --timestamp truck
 say "deformed"
 
-python3 benchmarks/gpu/render_grid.py "$OUT/grid_known_cage.png" --cams 2 17 42 \
+python3 benchmarks/gpu/render_grid.py "$OUT_DIR/grid_known_cage.png" --cams 2 17 42 \
   --run "source=$SRC" --run "position-only=$C/gt_pos/config.yml" --run "bbox scaling=$C/gt_bbox/config.yml" \
   --run "paper (sampled J)=$C/gt_sampled/config.yml" --run "ours (exact J + SH)=$C/gt_ours/config.yml" \
   --title "lego, known cage deformation (stretch 1.4 + bend + taper)" 2>&1 | tail -n 3 | tee -a "$LOG"
-python3 benchmarks/gpu/render_grid.py "$OUT/grid_learned.png" --cams 2 42 \
+python3 benchmarks/gpu/render_grid.py "$OUT_DIR/grid_learned.png" --cams 2 42 \
   --run "source=$SRC" --run "learned → known target=$C/learned/config.yml" --run "learned → truck mesh=$C/truck/config.yml" \
   2>&1 | tail -n 3 | tee -a "$LOG"
-python3 benchmarks/gpu/render_grid.py "$OUT/lambda_strip.png" --cams 17 \
+python3 benchmarks/gpu/render_grid.py "$OUT_DIR/lambda_strip.png" --cams 17 \
   --run "ours=$C/gt_ours/config.yml" --lambdas -0.25 0 0.25 0.5 0.75 1 1.25 2>&1 | tail -n 9 | tee -a "$LOG"
 say "rendered"
 
 python3 benchmarks/bench_e2e.py --device cuda --config "$SRC" --target "$K/known_target.npy" --sampled \
-  --out "$OUT/e2e_lego_cuda.json" 2>&1 | tail -n 4 | tee -a "$LOG"
-python3 benchmarks/gpu/silhouette.py "$SRC" "$OUT/silhouette_cuda.json" --up z 2>&1 | tail -n 6 | tee -a "$LOG"
-mkdir -p "$OUT/reports"
+  --out "$OUT_DIR/e2e_lego_cuda.json" 2>&1 | tail -n 4 | tee -a "$LOG"
+python3 benchmarks/gpu/silhouette.py "$SRC" "$OUT_DIR/silhouette_cuda.json" --up z 2>&1 | tail -n 6 | tee -a "$LOG"
+mkdir -p "$OUT_DIR/reports"
 for r in "$C"/*/; do
   n=$(basename "$r")
-  cp "$r/deform_report.json" "$OUT/reports/$n.json" 2>/dev/null
-  cp "$r/deform_report.png" "$OUT/reports/$n.png" 2>/dev/null
+  cp "$r/deform_report.json" "$OUT_DIR/reports/$n.json" 2>/dev/null
+  cp "$r/deform_report.png" "$OUT_DIR/reports/$n.png" 2>/dev/null
 done
 say "done"

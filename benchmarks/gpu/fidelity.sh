@@ -18,12 +18,12 @@
 set -uo pipefail
 [ $# -ge 1 ] || { echo "usage: $0 OUT_DIR" >&2; exit 2; }
 cd "$(dirname "$0")/../.."
-OUT=$(mkdir -p "$1" && cd "$1" && pwd)
+OUT_DIR=$(mkdir -p "$1" && cd "$1" && pwd)
 W=${WORK_DIR:-/tmp/cagegs_fidelity}
 D=${DATA_DIR:-data}
 MESHES=${MESHES:-"truck=$D/meshes/car/khronos_CesiumMilkTruck.glb box=procedural:box"}
 VIEWS=${VIEWS:-150} SIZE=${SIZE:-512} ITERS=${ITERS:-15000} TEST_VIEWS=${TEST_VIEWS:-24}
-LOG=$OUT/fidelity_log.txt
+LOG=$OUT_DIR/fidelity_log.txt
 T0=$(date +%s)
 say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
 mkdir -p "$W"
@@ -81,5 +81,5 @@ for name in "${names[@]}"; do
 done
 [ ${#args[@]} -gt 0 ] || { say "no trained run: stopping"; exit 1; }
 # shellcheck disable=SC2086
-python3 benchmarks/gpu/fidelity.py evaluate "${args[@]}" --test-views "$TEST_VIEWS" --out "$OUT" ${EVAL_ARGS:-} 2>&1 | tee -a "$LOG"
+python3 benchmarks/gpu/fidelity.py evaluate "${args[@]}" --test-views "$TEST_VIEWS" --out "$OUT_DIR" ${EVAL_ARGS:-} 2>&1 | tee -a "$LOG"
 say "done"
