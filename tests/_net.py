@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import http.client
+import os
+import signal
 import socket
+import subprocess
 
 
 def free_port() -> int:
@@ -23,3 +26,13 @@ def http_ok(port: int) -> bool:
         return ok
     except OSError:
         return False
+
+
+def stop_process_group(proc: subprocess.Popen) -> None:
+    """Ends a server started with ``start_new_session=True`` and everything it started."""
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()

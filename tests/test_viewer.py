@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _net import free_port, http_ok
+from _net import free_port, http_ok, stop_process_group
 from _reference import covariance as _covariance
 from _reference import polar_rotation as _polar
 
@@ -455,10 +454,5 @@ def test_ns_viewer_starts_and_answers_on_its_port(cage_run, tmp_path):
             time.sleep(0.5)
         assert ok, (tmp_path / "viewer.log").read_text(errors="replace")[-3000:]
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        stop_process_group(proc)
         log.close()

@@ -14,7 +14,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _net import free_port, http_ok
+from _net import free_port, http_ok, stop_process_group
 
 pytest.importorskip("nerfstudio")
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -180,12 +179,7 @@ def test_viewer_in_a_browser(browser_run, tmp_path):
         text = log_path.read_text(errors="replace")
         assert "Traceback" not in text, text[-3000:]
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        stop_process_group(proc)
         log.close()
 
 
