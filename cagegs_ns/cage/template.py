@@ -225,8 +225,13 @@ def radial_gauge(points: Tensor, cage: Cage, center: Tensor) -> Tensor:
     center = center.to(torch.float64)
     d = points.to(torch.float64) - center
     v = cage.verts.to(torch.float64) - center
-    face = hit_faces(d, Cage(v.detach(), cage.faces))
-    tri = v[cage.faces[face.clamp(min=0)]]  # [P, 3, 3]
+    return _gauge_of_hits(d, v, cage.faces, hit_faces(d, Cage(v.detach(), cage.faces)))
+
+
+def _gauge_of_hits(d: Tensor, v: Tensor, faces: Tensor, face: Tensor) -> Tensor:
+    """:func:`radial_gauge` of the rays ``d`` [P, 3] from the origin, given the cage vertices ``v``
+    [V, 3] (float64, origin-relative), its faces and the face each ray hits (``hit_faces``)."""
+    tri = v[faces[face.clamp(min=0)]]  # [P, 3, 3]
     n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     # The ray t * d meets the plane n . x = n . a at t = (n . a) / (n . d); the gauge is 1 / t.
     gauge = (n * d).sum(-1) / (n * tri[:, 0]).sum(-1).clamp(min=1e-300)
@@ -282,13 +287,12 @@ def fit_template(
         aspect = torch.clamp(half / half.amax(), min=min_aspect)
         verts = verts * aspect
     base = Cage(verts, faces)
-    origin = torch.zeros(3, dtype=torch.float64, device=pts.device)
     with torch.no_grad():
         rays = pts - center
-        missed = (hit_faces(rays, base) < 0) & (rays.norm(dim=1) > 0)
-        if bool(missed.any()):
+        face = hit_faces(rays, base)
+        if bool(((face < 0) & (rays.norm(dim=1) > 0)).any()):
             raise ValueError("cage template does not surround its bounding-box centre; cannot fit it")
-        gauge = radial_gauge(rays, base, origin)
+        gauge = _gauge_of_hits(rays, verts, faces, face)  # radial_gauge about the origin, hits reused
     scale = float(gauge.amax()) * (1.0 + margin)
     scale = max(scale, 1e-12 * float(half.amax()))
     cage = Cage(verts * scale + center, faces)
