@@ -4,6 +4,7 @@ learned pair."""
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 import torch
@@ -127,11 +128,11 @@ def _render(
     loss_title: str | None,
     title: str | None,
 ) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    # matplotlib's object API (no pyplot: no global figure state, safe off the main thread) and
+    # fixed margins instead of tight_layout, which draws the whole figure once more.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
 
     vs, vd = cage_src.verts.detach().cpu().to(torch.float64), cage_dst.verts.detach().cpu().to(torch.float64)
     faces = cage_src.faces.cpu()
@@ -147,29 +148,59 @@ def _render(
         rows.append(("deformed + C_s→t", [(deformed, "tab:green")], _np(vd)))
     with_loss = loss_title is not None
     heights = [1.0] * len(rows) + ([0.8] if with_loss else [])
-    fig = plt.figure(figsize=(13, 4 * sum(heights)), dpi=80)
-    grid = fig.add_gridspec(len(heights), 3, height_ratios=heights)
+    width, height = 13.0, 4.0 * sum(heights)  # inches
+    fig = Figure(figsize=(width, height), dpi=80)
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(
+        len(heights),
+        3,
+        height_ratios=heights,
+        left=0.45 / width,
+        right=1.0 - 0.15 / width,
+        bottom=0.5 / height,
+        top=1.0 - (0.75 if title else 0.3) / height,
+        wspace=0.18,
+        hspace=0.6 / (height / len(heights)),
+    )
     for r, (name, sets, cage_v) in enumerate(rows):
         for c, (ax_h, ax_v, view) in enumerate(_VIEWS):
             ax = fig.add_subplot(grid[r, c])
             for pts, color in sets:
-                ax.scatter(pts[:, ax_h], pts[:, ax_v], s=0.5, c=color, alpha=0.5, linewidths=0)
+                # markers (one stamp per point) draw far faster than a scatter collection
+                ax.plot(pts[:, ax_h], pts[:, ax_v], ls="none", marker="o", ms=0.8, mew=0, c=color, alpha=0.5)
             if cage_v is not None:
                 seg = cage_v[edges][:, :, [ax_h, ax_v]]
                 ax.add_collection(LineCollection(seg, colors="k", linewidths=0.6, alpha=0.7))
-                ax.scatter(cage_v[:, ax_h], cage_v[:, ax_v], s=4, c="k")
+                ax.plot(cage_v[:, ax_h], cage_v[:, ax_v], ls="none", marker="o", ms=2.0, mew=0, c="k")
             ax.set_aspect("equal", adjustable="datalim")
-            ax.set_title(f"{name} — {view}", fontsize=9)
+            # a fixed title position (y given) skips matplotlib's search for overlapping labels
+            ax.set_title(f"{name} — {view}", fontsize=9, y=1.0)
+            ax.locator_params(nbins=6)
             ax.tick_params(labelsize=7)
     if with_loss:
         _loss_panel(fig.add_subplot(grid[len(rows), :]), losses, loss_title)
     if title:
-        fig.suptitle(title)
-    fig.tight_layout()
+        fig.suptitle(title, y=1.0 - 0.15 / height, va="top")
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    plt.close(fig)
     return buf.getvalue()
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def _decade_formatter():
+    """Labels ``10⁻³`` for the decades of a log axis, in plain text (matplotlib's default labels are
+    mathtext, whose parser costs a noticeable part of the figure's time)."""
+    from matplotlib.ticker import FuncFormatter
+
+    def label(value: float, _pos: int) -> str:
+        exponent = round(math.log10(value)) if value > 0 else 0
+        if value <= 0 or not math.isclose(value, 10.0**exponent, rel_tol=1e-9):
+            return ""
+        return "10" + str(exponent).translate(_SUPERSCRIPT)
+
+    return FuncFormatter(label)
 
 
 def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
@@ -190,6 +221,7 @@ def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
             ax.plot(steps, shown, label=k, **style)
         ax.set_yscale("log")
         ax.set_ylim(lo, hi)
+        ax.yaxis.set_major_formatter(_decade_formatter())
         ax.legend(fontsize=8, ncol=len(keys))
     ax.set_xlabel("step")
-    ax.set_title(loss_title, fontsize=9)
+    ax.set_title(loss_title, fontsize=9, y=1.0)
