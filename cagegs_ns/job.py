@@ -25,7 +25,7 @@ import time
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Literal, Optional, Tuple, Union
+from typing import Any, Callable, Literal, Optional, Tuple, Union
 
 import torch
 import tyro
@@ -38,7 +38,7 @@ from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
 from cagegs_ns.ops.deform import DeformField, DeformSettings, deform_splats, interpolate_cage
 from cagegs_ns.select import SelectionSettings
-from cagegs_ns.threads import configure_threads
+from cagegs_ns.threads import Background, configure_threads
 from cagegs_ns.types import Cage, Splats
 
 CONSOLE = Console(stderr=True, soft_wrap=True)
@@ -1041,14 +1041,19 @@ def report_files(
     source_points: torch.Tensor | None = None,
     report_png: bool = True,
     title: str | None = None,
-) -> dict[str, bytes | str]:
+    background: bool = False,
+) -> dict[str, bytes | str | Callable[[], bytes]]:
     """The files beside the result: cages as OBJ (``cage_interpolated.obj`` when λ ≠ 1) and the
-    report PNG (``deform_report.png``: the learned, manual or fitted cages over the source)."""
-    from cagegs_ns.cage.report import render_cage_report, render_report
+    report PNG (``deform_report.png``: the learned, manual or fitted cages over the source).
+
+    With ``background`` the PNG is drawn in a thread that overlaps what the caller does next, and
+    its entry is a function that waits for the bytes (and raises the drawing's error), which
+    :func:`write` and ``write_run`` call when they write the file."""
+    from cagegs_ns.cage.report import cage_report_drawing, report_drawing
     from cagegs_ns.io.mesh import obj_text
 
     cs, cd = cages.cage_src, cages.cage_dst
-    files: dict[str, bytes | str] = {
+    files: dict[str, bytes | str | Callable[[], bytes]] = {
         "cage_source.obj": obj_text(cs.verts, cs.faces, header="cagegs_ns source cage"),
         "cage_deformed.obj": obj_text(cd.verts, cd.faces, header="cagegs_ns deformed cage (lambda=1)"),
     }
@@ -1061,10 +1066,12 @@ def report_files(
         files["deform_report.png"] = cages.png
     elif report_png and source_points is not None:
         if cages.learned is not None:
-            png = render_report(cages.learned, source_points, cages.target_points, title=title)
+            draw = report_drawing(cages.learned, source_points, cages.target_points, title=title)
         else:
-            png = render_cage_report(cs, cd, source_points, title=title)
-        files["deform_report.png"] = png
+            draw = cage_report_drawing(cs, cd, source_points, title=title)
+        files["deform_report.png"] = (
+            Background(draw, name="cagegs-report-png").result if background else draw()
+        )
     return files
 
 
@@ -1097,7 +1104,7 @@ def write(
     result: DeformResult,
     cages: CageResult,
     *,
-    files: dict[str, bytes | str] | None = None,
+    files: dict[str, bytes | str | Callable[[], bytes]] | None = None,
     report: dict[str, Any] | None = None,
     selection_box: Any = None,
 ) -> WriteResult:
@@ -1107,6 +1114,8 @@ def write(
     for ``method="cagegs"``, with the oriented box ``selection_box`` (if any) as the
     ``cage_obb_*`` buffers. With a .ply source the files and the report are written beside the
     .ply as ``<stem>.cage_source.obj``, ``<stem>.deform_report.json``, ``<stem>.deform_report.png``.
+    A file given as a function (see :func:`report_files`) is called when it is written, after the
+    checkpoint or the .ply.
     """
     from cagegs_ns.io.atomic import atomic_write_text
     from cagegs_ns.io.ply import write_gaussian_ply
@@ -1155,6 +1164,7 @@ def write(
             beside = {**files, REPORT_NAME: report_json(jsonable(report or {}))}
             for name, data in beside.items():
                 path = stem.with_name(f"{stem.stem}.{name}")
+                data = data() if callable(data) else data
                 if isinstance(data, str):
                     atomic_write_text(path, data)
                 else:
@@ -1273,6 +1283,21 @@ def run(job: Job) -> Outcome:
             report[key] = value
     if "yaw_search" in cages.report:
         report["target"]["frame"]["yaw_deg"] = cages.report["yaw_search"]["chosen_deg"]
+    learn_points = None  # the source samples in the frame the cage was learned in
+    if selection is not None:
+        scene = selection.scene
+        learn_points = selection.points if scene is None else scene.frame.to_local(selection.points)
+
+    with timer("report_files"):  # the PNG is drawn in the background while the job goes on
+        files = report_files(
+            cages,
+            job.deform.interpolation,
+            source_points=learn_points if cages.method == "learn" else splats.means,
+            report_png=job.output.report_png,
+            title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
+            background=True,
+        )
+        files.update(target.files)
 
     with timer("deform"):
         if selection is not None and selection.scene is not None:
@@ -1283,10 +1308,6 @@ def run(job: Job) -> Outcome:
         else:
             result = deform(splats, cages.cage_src, cages.cage_dst, job.deform, device=device, seed=seed)
     notes += result.notes
-    learn_points = None  # the source samples in the frame the cage was learned in
-    if selection is not None:
-        scene = selection.scene
-        learn_points = selection.points if scene is None else scene.frame.to_local(selection.points)
     if result.stats.get("det_nonpositive", 0) and cages.method == "learn":
         with timer("fold_hint"):
             notes.append(fold_hint(learn_points, cages.target_points, job.target, job.source.up, seed))
@@ -1296,16 +1317,6 @@ def run(job: Job) -> Outcome:
         CONSOLE.print(f"[yellow]warning:[/yellow] {note}")
     report["warnings"] = notes
     report["settings"] = jsonable(job)
-
-    with timer("report_files"):
-        files = report_files(
-            cages,
-            job.deform.interpolation,
-            source_points=learn_points if cages.method == "learn" else splats.means,
-            report_png=job.output.report_png,
-            title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
-        )
-        files.update(target.files)
     report["timings"] = dict(timer.seconds)
     with timer("write"):
         written = write(

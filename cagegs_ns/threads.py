@@ -15,6 +15,9 @@ a fixed count, and only there (the order of parallel sums depends on the count).
 Why it matters: cage learning runs many small parallel regions a step, and each one waits for its
 slowest thread. On cores that another process also uses, a thread that is switched out holds up
 all the others, so two threads on two shared cores can be an order of magnitude slower than one.
+
+:class:`Background` runs one function in a thread of its own, for work that overlaps the job's
+next stages (the report figure while the Gaussians are deformed and the run is written).
 """
 
 from __future__ import annotations
@@ -22,9 +25,12 @@ from __future__ import annotations
 import math
 import os
 import statistics
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Generic, TypeVar
 
 import torch
 
@@ -232,3 +238,45 @@ def adapt_threads() -> int:
     if count != torch.get_num_threads():
         torch.set_num_threads(count)
     return count
+
+
+T = TypeVar("T")
+
+
+class Background(Generic[T]):
+    """``fn()`` run in a daemon thread from construction on, so that it overlaps what the caller
+    does next (the report figure while the Gaussians are deformed and the run is written).
+
+    :meth:`result` waits for it and returns its value or raises its error in the caller's thread.
+    ``fn`` should read only CPU data that nobody changes meanwhile.
+    """
+
+    def __init__(self, fn: Callable[[], T], name: str = "cagegs-background") -> None:
+        self._fn = fn
+        self._value: T | None = None
+        self._error: BaseException | None = None
+        self.seconds = 0.0
+        """How long ``fn`` ran (set when it is done)."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._value = self._fn()
+        except BaseException as exc:  # handed to the caller by result()
+            self._error = exc
+        finally:
+            self.seconds = time.perf_counter() - t0
+            self._fn = None  # type: ignore[assignment]
+
+    def result(self) -> T:
+        """The value of ``fn()``, once it has returned.
+
+        Raises:
+            BaseException: whatever ``fn`` raised.
+        """
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value  # type: ignore[return-value]

@@ -392,13 +392,13 @@ def test_manual_cage_run_has_a_png_titled_with_the_source_run(
     import cagegs_ns.cage.report as report_mod
 
     titles = []
-    real = report_mod.render_cage_report
+    real = report_mod.cage_report_drawing
 
     def spy(*args, **kwargs):
         titles.append(kwargs.get("title"))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(report_mod, "render_cage_report", spy)
+    monkeypatch.setattr(report_mod, "cage_report_drawing", spy)
     src_cage, dst_cage, _, _, _ = affine_cages
     rc = _run(["--load-config", str(example_run), "--source-cage", str(src_cage), "--deformed-cage", str(dst_cage),
                "--output-dir", str(tmp_path), "--timestamp", "png", "--device", "cpu"])  # fmt: skip

@@ -169,3 +169,29 @@ def test_current_choice_is_the_applied_one(monkeypatch, no_env, restore_threads)
     assert T.current_choice().threads == 1 and "1.5" in T.current_choice().reason
     T.configure_threads(2)
     assert T.current_choice().threads == 2 and T.current_choice().busy is None
+
+
+def test_background_overlaps_the_caller_and_returns_the_value():
+    import threading
+
+    started, release = threading.Event(), threading.Event()
+
+    def work():
+        started.set()
+        assert release.wait(10)
+        return b"png"
+
+    job = T.Background(work)
+    assert started.wait(10)  # running while the caller goes on
+    release.set()
+    assert job.result() == b"png" and job.result() == b"png"
+    assert job.seconds > 0
+
+
+def test_background_error_is_raised_by_result():
+    def fails():
+        raise RuntimeError("drawing failed")
+
+    job = T.Background(fails)
+    with pytest.raises(RuntimeError, match="drawing failed"):
+        job.result()

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 import torch
@@ -73,7 +75,20 @@ def render_report(
         max_points: points drawn per set.
         title: optional figure title.
     """
-    cage_src, cage_dst = learned.normalised_cages()
+    return report_drawing(learned, source_points, target_points, max_points, title)()
+
+
+def report_drawing(
+    learned: LearnedCages,
+    source_points: Tensor,
+    target_points: Tensor,
+    max_points: int = 4000,
+    title: str | None = None,
+) -> Callable[[], bytes]:
+    """:func:`render_report` in two steps: what the figure shows is gathered on the CPU now, and the
+    function returned draws it (PNG bytes). The drawing reads none of the caller's tensors, so it
+    may run in another thread while the caller goes on. Arguments as for :func:`render_report`."""
+    cage_src, cage_dst = (c.to("cpu") for c in learned.normalised_cages())
     src = _subsample(
         _np((source_points.to(torch.float64) - learned.source_center.cpu()) / learned.source_scale.cpu()),
         max_points,
@@ -88,7 +103,8 @@ def render_report(
         f"loss — Chamfer (normalised) {learned.chamfer_before:.3g} → {learned.chamfer_after:.3g}, "
         f"{learned.timings.get('total', float('nan')):.1f} s"
     )
-    return _render(src, tgt, cage_src, cage_dst, learned.losses, loss_title, title)
+    losses = [dict(rec) for rec in learned.losses]
+    return partial(_render, src, tgt, cage_src, cage_dst, losses, loss_title, title)
 
 
 def render_cage_report(
@@ -105,6 +121,14 @@ def render_cage_report(
         max_points: points drawn.
         title: optional figure title.
     """
+    return cage_report_drawing(cage_src, cage_dst, source_points, max_points, title)()
+
+
+def cage_report_drawing(
+    cage_src: Cage, cage_dst: Cage, source_points: Tensor, max_points: int = 4000, title: str | None = None
+) -> Callable[[], bytes]:
+    """:func:`render_cage_report` in two steps, like :func:`report_drawing`: the data gathered on the
+    CPU now, the returned function draws it. Arguments as for :func:`render_cage_report`."""
     from cagegs_ns.ops.chamfer import normalise_points
 
     pts = source_points.detach().cpu().to(torch.float64)
@@ -116,7 +140,7 @@ def render_cage_report(
         Cage(norm(cage_src.verts), cage_src.faces.cpu()),
         Cage(norm(cage_dst.verts), cage_src.faces.cpu()),
     )
-    return _render(src, None, cs, cd, [], None, title)
+    return partial(_render, src, None, cs, cd, [], None, title)
 
 
 def _render(

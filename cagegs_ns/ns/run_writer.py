@@ -23,6 +23,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -108,6 +109,12 @@ def _check_extra_file_name(name: str) -> PurePosixPath:
     return p
 
 
+def _check_extra_file_data(name: PurePosixPath, data: Any, allow_callable: bool) -> Any:
+    if not isinstance(data, (bytes, bytearray, str)) and not (allow_callable and callable(data)):
+        raise ValueError(f"extra file {str(name)!r} must be bytes or str, got {type(data).__name__}")
+    return data
+
+
 def _is_within(path: Path, folder: Path) -> bool:
     try:
         path.relative_to(folder)
@@ -125,7 +132,7 @@ def write_run(
     method_name: str = "cagegs",
     timestamp: str | None = None,
     extra_buffers: dict[str, Tensor] | None = None,
-    files: dict[str, bytes | str] | None = None,
+    files: dict[str, bytes | str | Callable[[], bytes | str]] | None = None,
     report: dict[str, Any] | None = None,
     source_ckpt: dict[str, Any] | None = None,
     interpolation: float | None = None,
@@ -148,7 +155,9 @@ def write_run(
         method_name: "cagegs" (default; needs the cagegs plugin to open) or "splatfacto".
         timestamp: run folder name (default: now, `%Y-%m-%d_%H%M%S`).
         extra_buffers: name -> tensor stored as `_model.<name>` in the checkpoint.
-        files: extra files, relative name -> bytes or str, written into the run directory.
+        files: extra files, relative name -> bytes or str, written into the run directory; or a
+            function returning them, called after the checkpoint is written (so that work such as
+            drawing a figure in a thread overlaps the write).
         report: caller's report (stage timings, settings, metrics), merged into deform_report.json.
         source_ckpt: the already loaded source checkpoint dict, to skip reading it again.
         interpolation: the deformation λ the run was written at; stored in the model config's
@@ -172,8 +181,7 @@ def write_run(
     run_dir = (Path(output_dir).absolute() / experiment_name / method_name / timestamp).resolve()
     extra = {_check_extra_file_name(k): v for k, v in (files or {}).items()}
     for name, data in extra.items():
-        if not isinstance(data, (bytes, bytearray, str)):
-            raise ValueError(f"extra file {str(name)!r} must be bytes or str, got {type(data).__name__}")
+        _check_extra_file_data(name, data, allow_callable=True)
 
     src_run: Path | None = None
     if source_config is not None:
@@ -237,6 +245,8 @@ def write_run(
 
             write_views_dataset(tmp / "data", splats, n_views=8, size=128)
         for name, data in extra.items():
+            if callable(data):  # made meanwhile (e.g. a figure drawn in a thread): wait for it now
+                data = _check_extra_file_data(name, data(), allow_callable=False)
             target = tmp / name
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_bytes(data.encode("utf-8") if isinstance(data, str) else bytes(data))
