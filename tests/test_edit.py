@@ -282,3 +282,25 @@ def test_faded_run_keeps_its_fade_for_any_edited_cage():
     assert torch.equal(m2[w == 0], x[w == 0]) and int(faded.frozen.sum()) == int((w == 0).sum())
     # a plain run (w = 1 everywhere) needs no fade
     assert stored_weights(x.float(), means.float(), jac.float(), full, target) is None
+
+
+def test_field_by_the_kernel_equals_the_field_by_passes_also_on_the_surface_and_for_nan(device):
+    """The one-pass kernel build and the per-vertex exact-Jacobian passes give the same field,
+    for points on cage vertices and faces (left to the passes' surface fix-up) too; a non-finite
+    centre stays where it is."""
+    from cagegs_ns.ops import native
+
+    if not native.available(device, warn=False):
+        pytest.skip("no fused kernel on this device")
+    cage = _cage().to(device)
+    x = torch.cat([cage.verts[:2], cage.verts[cage.faces[:2]].mean(1), _points(300).to(device)])
+    x[-1, 1] = float("nan")
+    by_kernel = CageField(x, cage.verts, cage.faces, dtype=torch.float64, backend="auto")
+    by_passes = CageField(x, cage.verts, cage.faces, dtype=torch.float64, backend="torch")
+    target = _edited(cage.to("cpu")).to(device)
+    (m1, j1), (m2, j2) = by_kernel.evaluate(target), by_passes.evaluate(target)
+    torch.testing.assert_close(m1[:-1], m2[:-1], atol=1e-10, rtol=0)
+    torch.testing.assert_close(j1[:4], j2[:4], atol=0, rtol=0)  # the same fix-up for surface points
+    torch.testing.assert_close(j1[4:-1], j2[4:-1], atol=1e-7, rtol=0)
+    assert torch.equal(j1[-1], torch.eye(3, dtype=torch.float64, device=device))
+    assert torch.isnan(m1[-1, 1]) and torch.equal(m1[-1, [0, 2]], x[-1, [0, 2]])

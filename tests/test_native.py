@@ -266,3 +266,39 @@ def test_cuda_kernel_on_a_million_points():
         # faces), where a 50-digit reference shows both paths off by ~1e-6 (seen on the CPU).
         assert err[inside].quantile(0.99) < 1e-10 and err[inside].max() < 1e-5 and err.max() < 1e-3
         assert (got[0].cpu()[idx] - other[0]).abs().max() < 1e-8
+
+
+def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, cpu_kernel):
+    """φ and ∇φ in one pass: contracted with any displacement they are the kernel's own map and J."""
+    if device.type == "cuda" and not native.available(device, warn=False):
+        pytest.fail(f"CUDA is present but the CUDA kernel did not build: {native._ERRORS}")
+    verts, faces = _lumpy_cage()
+    pts = _points(2000, seed=3, radius=1.4)
+    scale = float(_bbox_diagonal(verts))
+    basis, wsum, flag = native.basis(pts.to(device), verts.to(device), faces.to(device), scale)
+    basis, wsum, flag = basis.cpu(), wsum.cpu(), flag.cpu()
+    assert basis.shape == (2000, 4, verts.shape[0]) and not flag.any()
+    inside = wsum > 0
+    # partition of unity and linear precision: Σφ = 1, Σφ·C = x, Σ∇φ = 0, Σ∇φ ⊗ C = I
+    torch.testing.assert_close(
+        basis[inside, 0].sum(-1), torch.ones(int(inside.sum()), dtype=F64), atol=1e-12, rtol=0
+    )
+    torch.testing.assert_close(basis[inside, 0] @ verts, pts[inside], atol=1e-11, rtol=0)
+    torch.testing.assert_close(
+        basis[inside, 1:].sum(-1), torch.zeros(int(inside.sum()), 3, dtype=F64), atol=1e-9, rtol=0
+    )
+    for seed, disp in enumerate((_bend(verts) - verts, 0.3 * torch.randn(verts.shape, dtype=F64))):
+        m, j, w, f = native.map_and_jacobian(pts, verts, disp, faces, scale)
+        assert not f.any()
+        torch.testing.assert_close(pts + basis[:, 0] @ disp, m, atol=1e-11, rtol=0)
+        jac = torch.eye(3, dtype=F64) + (basis[:, 1:] @ disp).transpose(1, 2)
+        err = (jac - j).abs().amax((1, 2)) / j.abs().amax((1, 2))
+        assert err[inside].max() < 1e-9 and err[~inside].quantile(0.99) < 1e-8, seed
+        assert torch.equal(w, wsum)
+
+
+def test_basis_kernel_flags_surface_points(cpu_kernel):
+    verts, faces = _lumpy_cage()
+    pts = torch.cat([verts[:3], verts[faces[:2]].mean(1), _points(10, seed=4, radius=0.3)])
+    _, _, flag = native.basis(pts, verts, faces, float(_bbox_diagonal(verts)))
+    assert flag[:5].all() and not flag[5:].any()

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cagegs_ns.ops import native
 from cagegs_ns.ops.covariance import det3
 from cagegs_ns.ops.jacobian import exact_jacobian
 
@@ -42,10 +43,11 @@ _AXES = {"x": 0, "y": 1, "z": 2}
 class CageField:
     """φ and ∇φ of fixed Gaussian centres w.r.t. a source cage: the cage map of any deformed cage.
 
-    Built once (``ceil(V / 3)`` passes of :func:`~cagegs_ns.ops.jacobian.exact_jacobian`: each pass
-    displaces three vertices, one per axis, so its deformed centres and Jacobians read off φ and ∇φ of
-    those three); then :meth:`evaluate` gives μ' and J of any cage with the source's faces by one
-    matmul. Rows of ``frozen`` Gaussians are zero, so they keep μ' = μ and J = I exactly (Gaussians a
+    Built once (one pass of the fused kernel, which gives φ and ∇φ of every vertex; points it leaves
+    to PyTorch, on the cage surface, take ``ceil(V / 3)`` passes of
+    :func:`~cagegs_ns.ops.jacobian.exact_jacobian` with its surface fix-up, each displacing three
+    vertices, one per axis); then :meth:`evaluate` gives μ' and J of any cage with the source's faces
+    by one matmul. Non-finite centres get zero rows (they stay where they are, J = I). Rows of ``frozen`` Gaussians are zero, so they keep μ' = μ and J = I exactly (Gaussians a
     run did not deform: outside its selection, or outside the cage with ``--outside keep``).
     ``weights`` = (w [N], ∇w [N, 3]) fades the map as a scene selection does: μ'' = x + w·(μ' − x),
     J'' = I + w·(J − I) + (μ' − x)·∇wᵀ, which is still linear in the cage (φ → w·φ,
@@ -80,31 +82,18 @@ class CageField:
         self.source_verts = source_verts.detach().to(device=device, dtype=torch.float64)
         self.faces = faces.detach().to(device=device, dtype=torch.int64)
         self.position_only = bool(position_only)
-        x = means.detach().to(torch.float64)
-        vs = self.source_verts
-        scale = float((vs.amax(0) - vs.amin(0)).norm().clamp(min=1e-12))
-        basis = torch.zeros(n, 4, v, dtype=dtype, device=device)
-        for start in range(0, v, 3):
-            group = list(range(start, min(v, start + 3)))
-            disp = torch.zeros_like(vs)
-            for axis, vert in enumerate(group):
-                disp[vert, axis] = scale
-            mapped, jac, _, _ = exact_jacobian(x, vs, vs + disp, self.faces, backend=backend)
-            for axis, vert in enumerate(group):
-                basis[:, 0, vert] = ((mapped[:, axis] - x[:, axis]) / scale).to(dtype)
-                if not self.position_only:
-                    grad = jac[:, axis, :].clone()
-                    grad[:, axis] -= 1.0
-                    basis[:, 1:, vert] = (grad / scale).to(dtype)
+        basis = _field_basis(means.detach().to(torch.float64), self.source_verts, self.faces, backend)
+        if self.position_only:
+            basis[:, 1:] = 0
         self.frozen = torch.zeros(n, dtype=torch.bool, device=device)
         if weights is not None:
             w, grad = (t.detach().to(device=device, dtype=torch.float64) for t in weights)
-            phi = basis[:, 0].to(torch.float64)
+            phi = basis[:, 0].clone()
             if not self.position_only:
-                grads = basis[:, 1:].to(torch.float64) * w[:, None, None] + grad[:, :, None] * phi[:, None, :]
-                basis[:, 1:] = grads.to(dtype)
-            basis[:, 0] = (phi * w[:, None]).to(dtype)
+                basis[:, 1:] = basis[:, 1:] * w[:, None, None] + grad[:, :, None] * phi[:, None, :]
+            basis[:, 0] = phi * w[:, None]
             self.frozen = (w == 0) & (grad == 0).all(-1)
+        basis = basis.to(dtype)
         if frozen is not None:
             self.frozen = self.frozen | frozen.to(device=device, dtype=torch.bool)
         basis[self.frozen] = 0
@@ -176,6 +165,58 @@ class CageField:
         if self.position_only:
             score = self._basis.view(self.num, 4, -1)[idx, 0].abs() * moved[None]
         return count, sorted(set(score.argmax(1).tolist()))
+
+
+BASIS_CHUNK_ELEMENTS = 1 << 26
+"""Float64 elements of φ and ∇φ ([points, 4, V]) computed per fused-kernel call while building a
+:class:`CageField` (512 MiB)."""
+
+
+def _basis_by_passes(x: Tensor, vs: Tensor, faces: Tensor, backend: str) -> Tensor:
+    """[P, 4, V] float64 φ and ∇φ of finite points by ``ceil(V / 3)`` exact-Jacobian passes."""
+    n, v = int(x.shape[0]), int(vs.shape[0])
+    scale = float((vs.amax(0) - vs.amin(0)).norm().clamp(min=1e-12))
+    basis = torch.zeros(n, 4, v, dtype=torch.float64, device=x.device)
+    for start in range(0, v, 3):
+        group = list(range(start, min(v, start + 3)))
+        disp = torch.zeros_like(vs)
+        for axis, vert in enumerate(group):
+            disp[vert, axis] = scale
+        mapped, jac, _, _ = exact_jacobian(x, vs, vs + disp, faces, backend=backend)
+        for axis, vert in enumerate(group):
+            basis[:, 0, vert] = (mapped[:, axis] - x[:, axis]) / scale
+            grad = jac[:, axis, :].clone()
+            grad[:, axis] -= 1.0
+            basis[:, 1:, vert] = grad / scale
+    return basis
+
+
+def _field_basis(x: Tensor, vs: Tensor, faces: Tensor, backend: str) -> Tensor:
+    """[N, 4, V] float64 φ (row 0) and ∇φ (rows 1-3) of the points ``x`` w.r.t. the cage ``vs``.
+
+    By the fused kernel where it runs (``backend`` as :func:`~cagegs_ns.ops.jacobian.exact_jacobian`
+    takes it), with the points it flags recomputed by :func:`_basis_by_passes`; else by passes alone.
+    """
+    n, v = int(x.shape[0]), int(vs.shape[0])
+    finite = torch.isfinite(x).all(-1)
+    x_safe = torch.where(finite[:, None], x, torch.zeros_like(x))
+    if backend == "native":
+        native.load(x.device)  # raises NativeBuildError with the reason
+    if backend == "torch" or not native.available(x.device):
+        basis = _basis_by_passes(x_safe, vs, faces, "torch")
+    else:
+        scale = float((vs.amax(0) - vs.amin(0)).norm())
+        basis = torch.empty(n, 4, v, dtype=torch.float64, device=x.device)
+        step = max(1, BASIS_CHUNK_ELEMENTS // (4 * v))
+        for start in range(0, n, step):
+            sl = slice(start, min(n, start + step))
+            part, _, flag = native.basis(x_safe[sl], vs, faces, scale)
+            idx = flag.nonzero().squeeze(1)
+            if idx.numel():
+                part[idx] = _basis_by_passes(x_safe[sl][idx], vs, faces, "torch")
+            basis[sl] = part
+    basis[~finite] = 0
+    return basis
 
 
 def frozen_rows(

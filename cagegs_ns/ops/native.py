@@ -6,6 +6,8 @@ kernel computes the same formula per point in registers, carrying the gradient f
 numbers with three tangents): on CUDA it is built with ``nvcc`` for the GPU's own architecture, on
 the CPU with the system C++ compiler (threads over points). Both are plain C libraries loaded with
 ``ctypes``: no PyTorch headers, so a build takes seconds, not the minutes of a torch extension.
+A second entry point (:func:`basis`) gives the MVC weights and their gradients themselves, which
+:class:`~cagegs_ns.cage.edit.CageField` stores for live editing.
 
 Builds are cached under ``$CAGEGS_CACHE`` (default ``~/.cache/cagegs_ns``), keyed by the source,
 the compiler and its flags. ``CAGEGS_NATIVE=0`` turns the kernel off; a missing compiler or a
@@ -45,6 +47,19 @@ _ARGTYPES = [
     ctypes.c_double,  # scale
     ctypes.c_void_p,  # mapped
     ctypes.c_void_p,  # jac
+    ctypes.c_void_p,  # wsum
+    ctypes.c_void_p,  # flag
+]
+
+_BASIS_ARGTYPES = [
+    ctypes.c_void_p,  # points
+    ctypes.c_int64,  # num_p
+    ctypes.c_void_p,  # verts
+    ctypes.c_int64,  # num_v
+    ctypes.c_void_p,  # faces
+    ctypes.c_int64,  # num_f
+    ctypes.c_double,  # scale
+    ctypes.c_void_p,  # basis
     ctypes.c_void_p,  # wsum
     ctypes.c_void_p,  # flag
 ]
@@ -151,13 +166,12 @@ def _build(key: str) -> ctypes.CDLL:
         lib = ctypes.CDLL(str(lib_path))
     except OSError as exc:
         raise NativeBuildError(f"could not load {lib_path}: {exc}") from exc
-    if key == "cpu":
-        fn = lib.cagegs_mvc_jacobian_cpu
-        fn.argtypes = _ARGTYPES + [ctypes.c_int]
-    else:
-        fn = lib.cagegs_mvc_jacobian_cuda
-        fn.argtypes = _ARGTYPES + [ctypes.c_void_p, ctypes.c_int]
-    fn.restype = ctypes.c_int
+    tail = [ctypes.c_int] if key == "cpu" else [ctypes.c_void_p, ctypes.c_int]
+    suffix = "cpu" if key == "cpu" else "cuda"
+    for name, argtypes in (("jacobian", _ARGTYPES), ("basis", _BASIS_ARGTYPES)):
+        fn = getattr(lib, f"cagegs_mvc_{name}_{suffix}")
+        fn.argtypes = argtypes + tail
+        fn.restype = ctypes.c_int
     return lib
 
 
@@ -236,3 +250,42 @@ def map_and_jacobian(
         if lib.cagegs_mvc_jacobian_cpu(*args, torch.get_num_threads()) != 0:
             raise RuntimeError("fused MVC-Jacobian kernel could not start its threads")
     return mapped, jac, wsum, flag.bool()
+
+
+def basis(points: Tensor, verts: Tensor, faces: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
+    """MVC weights φ and their gradients ∇φ of finite points, by the fused kernel (no surface fix-up).
+
+    φ [V] is the same for every deformed cage of a source cage (μ'(x) = x + φ(x)·(C' − C)), so one
+    pass gives what :func:`map_and_jacobian` gives for one displacement at a time.
+
+    Args:
+        points: [P, 3] float64 finite points.
+        verts: [V, 3] float64 source cage; faces: [F, 3] int64.
+        scale: the source cage's bounding-box diagonal.
+
+    Returns:
+        basis [P, 4, V] (row 0 φ, rows 1-3 ∂φ/∂x, ∂φ/∂y, ∂φ/∂z), wsum [P] (float64) and flag [P]
+        bool: True where the kernel left the point to the PyTorch path (as :func:`map_and_jacobian`).
+    """
+    device = points.device
+    lib = load(device)
+    pts = points.detach().to(torch.float64).contiguous()
+    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    num, num_v = pts.shape[0], vs.shape[0]
+    out = torch.empty(num, 4, num_v, dtype=torch.float64, device=device)
+    wsum = torch.empty(num, dtype=torch.float64, device=device)
+    flag = torch.empty(num, dtype=torch.uint8, device=device)
+    args = [
+        pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), fc.shape[0], float(scale),
+        out.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
+    ]  # fmt: skip
+    if device.type == "cuda":
+        with torch.cuda.device(device):
+            stream = torch.cuda.current_stream(device).cuda_stream
+            code = lib.cagegs_mvc_basis_cuda(*args, ctypes.c_void_p(stream), device.index or 0)
+        if code != 0:
+            raise RuntimeError(f"fused MVC-basis kernel launch failed (cudaError {code})")
+    elif lib.cagegs_mvc_basis_cpu(*args, torch.get_num_threads()) != 0:
+        raise RuntimeError("fused MVC-basis kernel could not start its threads")
+    return out, wsum, flag.bool()
