@@ -1238,6 +1238,10 @@ def run(job: Job) -> Outcome:
         notes += selection.notes
         report.update(selection.report)
 
+    if job.output.report_png and target.kind == "shape":
+        from cagegs_ns.cage.report import preload_drawing
+
+        Background(preload_drawing, name="cagegs-report-preload")  # overlaps the learning
     with timer("cage"):
         if target.kind == "manual":
             cages = manual_cage(target)

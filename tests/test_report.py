@@ -89,3 +89,13 @@ def test_background_png_is_complete_when_the_command_returns(example_run, manual
     assert run_cli(cmd.main, verbose=False) == 0
     (png,) = tmp_path.rglob("deform_report.png")
     Image.open(png).load()  # a truncated file raises
+
+
+def test_preload_drawing_imports_matplotlib_off_the_main_thread():
+    import sys
+
+    from cagegs_ns.cage.report import preload_drawing
+    from cagegs_ns.threads import Background
+
+    Background(preload_drawing).result()
+    assert "matplotlib.figure" in sys.modules and "matplotlib.backends.backend_agg" in sys.modules

@@ -53,6 +53,20 @@ def loss_limits(curves: list[np.ndarray]) -> tuple[float, float]:
     return lo / 1.5, hi * 1.5
 
 
+def preload_drawing() -> None:
+    """Imports what drawing a report needs (matplotlib: about half a second) and loads its font, so
+    that a later drawing starts at once. Meant for a thread that runs while the cage is learned."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import LineCollection  # noqa: F401
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter  # noqa: F401
+
+    fig = Figure(figsize=(1, 1), dpi=10)
+    FigureCanvasAgg(fig)
+    fig.text(0.5, 0.5, "0")
+    fig.savefig(io.BytesIO(), format="png")  # also loads the image writer's plug-ins
+
+
 def render_report(
     learned: LearnedCages,
     source_points: Tensor,
