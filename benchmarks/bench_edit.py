@@ -5,7 +5,7 @@ What the `cagegs` viewer runs when a cage vertex is dragged (`cagegs_ns.ns.edito
 icosphere cage:
 
 1. the precomputation, once per loaded model: `CageField`, φ and ∇φ of every centre w.r.t. the
-   source cage (⌈V/3⌉ passes of the exact Jacobian, the fused kernel where it builds);
+   source cage (one pass of the fused kernel where it builds, else ⌈V/3⌉ exact-Jacobian passes);
 2. per edit: μ' and J of the edited cage by one matmul (written into the model's λ = 1 buffers),
    the fold count (det J ≤ 0), then the covariance and SH update and the copy into the Gaussians:
    "eager" = `apply_deformation_fast` launched kernel by kernel; "graphed" = the same update
@@ -73,10 +73,12 @@ def _edits(cage, count: int, seed: int = 1) -> list[torch.Tensor]:
 
 def bench(n: int, device: torch.device, paths: list[str], repeats: int) -> dict:
     from cagegs_ns.cage.edit import CageField
+    from cagegs_ns.ops import native
     from cagegs_ns.ops.deform import DeformField, FastDeformGraph, apply_deformation, apply_deformation_fast
     from cagegs_ns.ops.jacobian import exact_jacobian
 
     splats, cage = _inputs(n, device)
+    native.available(device)  # the kernel is built and loaded once per process, not per model
     _sync(device)
     t0 = time.perf_counter()
     field = CageField(splats.means, cage.verts, cage.faces, dtype=torch.float32)

@@ -65,7 +65,7 @@ class CageEditor:
 
     @property
     def field(self) -> CageField:
-        """The cage field of the source Gaussians (built on first use: ⌈V/3⌉ exact-Jacobian passes)."""
+        """The cage field of the source Gaussians (built on first use: one pass of the fused kernel)."""
         if self._field is None:
             self._field = self._build_field()
         return self._field
