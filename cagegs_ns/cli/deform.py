@@ -156,10 +156,10 @@ def run_and_report(job: Job) -> int:
 
 def entrypoint() -> None:
     """Console script entry point."""
-    from cagegs_ns.cli._common import run_cli
+    from cagegs_ns.cli._common import exit_now, run_cli
 
     args = sys.argv[1:]
-    sys.exit(run_cli(lambda: parse_command(args).main(), verbose="--verbose" in args))
+    exit_now(run_cli(lambda: parse_command(args).main(), verbose="--verbose" in args), main=entrypoint)
 
 
 if __name__ == "__main__":
