@@ -149,6 +149,23 @@ def test_reads_any_order_float64_ascii_with_extra_properties(tmp_path, sh_degree
     assert_splats_equal(ref, back, atol=atol)
 
 
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+@pytest.mark.parametrize("sh_degree", [0, 3])
+def test_reads_any_order_float32_exactly(tmp_path, sh_degree, byte_order):
+    """float32 properties in any order and either byte order (little-endian files read through one
+    float32 view, others field by field): the stored values, bit for bit, in contiguous tensors."""
+    s = random_splats(50, sh_degree, seed=4)
+    cols = {k: v.astype(byte_order + "f4") for k, v in _trainer_columns(s).items()}
+    names = list(cols)
+    order = np.random.default_rng(7).permutation(len(names))
+    _write_vertex_ply(tmp_path / "a.ply", {names[i]: cols[names[i]] for i in order})
+    back = read_gaussian_ply(tmp_path / "a.ply")
+    for name, t in s.as_dict().items():
+        got = getattr(back, name)
+        assert got.dtype == torch.float32 and got.is_contiguous(), name
+        assert torch.equal(got, t), name
+
+
 def test_f_rest_is_channel_major(tmp_path):
     n, km1 = 3, 15
     cols = _trainer_columns(random_splats(n, 3))

@@ -194,14 +194,38 @@ def _read_trainer_layout(path: Path, vertex) -> Splats:
         raise ValueError(f"{path}: not a Gaussian-splat PLY, vertex element lacks properties {missing}")
     data = vertex.data
     rest_names = _f_rest_names(props, str(path))
+    columns = _float32_columns(data) or _columns
     return splats_from_numpy(
-        means=_columns(data, ("x", "y", "z")),
-        quats=_columns(data, ("rot_0", "rot_1", "rot_2", "rot_3")),
-        scales=_columns(data, ("scale_0", "scale_1", "scale_2")),
-        opacities=_columns(data, ("opacity",)),
-        features_dc=_columns(data, ("f_dc_0", "f_dc_1", "f_dc_2")),
-        features_rest=_sh_rest_from_flat(_columns(data, rest_names), str(path)),
+        means=columns(data, ("x", "y", "z")),
+        quats=columns(data, ("rot_0", "rot_1", "rot_2", "rot_3")),
+        scales=columns(data, ("scale_0", "scale_1", "scale_2")),
+        opacities=columns(data, ("opacity",)),
+        features_dc=columns(data, ("f_dc_0", "f_dc_1", "f_dc_2")),
+        features_rest=_sh_rest_from_flat(columns(data, rest_names), str(path)),
     )
+
+
+def _float32_columns(data: np.ndarray):
+    """For a packed structured array of native-order float32 fields only (the usual trainer PLY): a
+    ``_columns`` that gathers the named fields from one [N, fields] float32 view in one pass,
+    keeping float32 (the same values as through float64). None for any other layout."""
+    fields = data.dtype.fields or {}
+    f32 = np.dtype(np.float32)
+    offsets = sorted(offset for dtype, offset, *_ in fields.values())
+    if (
+        not fields
+        or any(dtype != f32 for dtype, *_ in fields.values())
+        or offsets != list(range(0, 4 * len(fields), 4))
+        or data.dtype.itemsize != 4 * len(fields)
+    ):
+        return None
+    flat = np.asarray(data).view(np.float32).reshape(len(data), len(fields))
+    index = {name: offset // 4 for name, (_, offset, *_) in fields.items()}
+
+    def columns(_data: np.ndarray, names: list[str] | tuple[str, ...]) -> np.ndarray:
+        return flat[:, [index[n] for n in names]]
+
+    return columns
 
 
 def _unorm(v: np.ndarray, shift: int, bits: int) -> np.ndarray:
