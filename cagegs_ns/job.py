@@ -1238,10 +1238,14 @@ def run(job: Job) -> Outcome:
         notes += selection.notes
         report.update(selection.report)
 
-    if job.output.report_png and target.kind == "shape":
+    # The report figure is drawn in a thread. On a GPU it overlaps the learning (imports), the
+    # deformation and the write; on the CPU only the write, as it would take cores from the
+    # intra-op threads of the learning and the deformation.
+    overlap = device.type == "cuda"
+    if overlap and job.output.report_png and target.kind == "shape":
         from cagegs_ns.cage.report import preload_drawing
 
-        Background(preload_drawing, name="cagegs-report-preload")  # overlaps the learning
+        Background(preload_drawing, name="cagegs-report-preload")
     with timer("cage"):
         if target.kind == "manual":
             cages = manual_cage(target)
@@ -1292,17 +1296,19 @@ def run(job: Job) -> Outcome:
         scene = selection.scene
         learn_points = selection.points if scene is None else scene.frame.to_local(selection.points)
 
-    with timer("report_files"):  # the PNG is drawn in the background while the job goes on
-        files = report_files(
-            cages,
-            job.deform.interpolation,
-            source_points=learn_points if cages.method == "learn" else splats.means,
-            report_png=job.output.report_png,
-            title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
-            background=True,
-        )
-        files.update(target.files)
+    def files_beside() -> dict[str, Any]:
+        with timer("report_files"):
+            files = report_files(
+                cages,
+                job.deform.interpolation,
+                source_points=learn_points if cages.method == "learn" else splats.means,
+                report_png=job.output.report_png,
+                title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
+                background=True,
+            )
+            return {**files, **target.files}
 
+    files = files_beside() if overlap else None
     with timer("deform"):
         if selection is not None and selection.scene is not None:
             result, added = deform_in_scene(
@@ -1321,6 +1327,7 @@ def run(job: Job) -> Outcome:
         CONSOLE.print(f"[yellow]warning:[/yellow] {note}")
     report["warnings"] = notes
     report["settings"] = jsonable(job)
+    files = files_beside() if files is None else files
     report["timings"] = dict(timer.seconds)
     with timer("write"):
         written = write(
