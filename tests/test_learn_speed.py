@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from cagegs_ns.cage import learn
@@ -44,14 +45,17 @@ def test_cpu_adam_matches_torch_adam_bit_for_bit():
     assert [g["name"] for g in ours.param_groups[:1]] == ["a"]
 
 
-def test_cpu_learning_does_not_import_torch_dynamo():
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def test_learning_does_not_import_torch_dynamo(device):
     """Building and stepping a torch optimizer imports torch._dynamo (seconds on a cold start)."""
-    code = """
+    if device == "cuda" and not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    code = f"""
 import sys, torch
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages
 gen = torch.Generator().manual_seed(0)
-src = torch.rand(600, 3, generator=gen, dtype=torch.float64)
-tgt = torch.rand(600, 3, generator=gen, dtype=torch.float64) * 1.2
+src = torch.rand(600, 3, generator=gen, dtype=torch.float64).to("{device}")
+tgt = (torch.rand(600, 3, generator=gen, dtype=torch.float64) * 1.2).to("{device}")
 learn_cages(src, tgt, CageLearnConfig(num_steps=3, refine_steps=2, batch_size=64, encoder_points=128,
             eval_samples=200), progress=False)
 print("dynamo" if "torch._dynamo" in sys.modules else "no dynamo")
@@ -60,3 +64,45 @@ print("dynamo" if "torch._dynamo" in sys.modules else "no dynamo")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().splitlines()[-1] == "no dynamo"
+
+
+def _graph_adam_run(device: str, monkeypatch=None):
+    """25 steps of ours and torch's capturable single-tensor Adam on the same gradients."""
+    if monkeypatch is not None:  # torch checks that capturable parameters sit on a CUDA-like device
+        import torch.optim.adam as adam_mod
+
+        monkeypatch.setattr(adam_mod, "_get_capturable_supported_devices", lambda *a, **k: ["cpu", "cuda"])
+    ours_p, ref_p = (
+        [torch.nn.Parameter(p.detach().to(device)) for p in _params(0)],
+        [torch.nn.Parameter(p.detach().to(device)) for p in _params(0)],
+    )
+    groups = lambda ps: [{"params": ps[:2], "lr": 1e-3, "name": "a"}, {"params": ps[2:], "lr": 0.0}]  # noqa: E731
+    ours = learn._GraphAdam(groups(ours_p), torch.device(device))
+    ref = torch.optim.Adam(groups(ref_p), capturable=True, foreach=False)
+    for g in ref.param_groups:
+        g["lr"] = torch.tensor(float(g["lr"]), device=device)
+    gen = torch.Generator().manual_seed(1)
+    for step in range(25):
+        grads = [torch.randn(p.shape, generator=gen, dtype=p.dtype).to(device) for p in ours_p]
+        for opt, params in ((ours, ours_p), (ref, ref_p)):
+            opt.zero_grad(set_to_none=True)
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g.clone()
+            if step == 10:  # the schedule fills the learning-rate tensors in place
+                opt.param_groups[0]["lr"].fill_(1e-4)
+                opt.param_groups[1]["lr"].fill_(5e-3)
+            opt.step()
+        for a, b in zip(ours_p, ref_p, strict=True):
+            torch.testing.assert_close(a, b, atol=0, rtol=1e-6 if device == "cuda" else 0, msg=f"step {step}")
+
+
+def test_graph_adam_matches_torch_capturable_adam_bit_for_bit_on_cpu(monkeypatch):
+    """The CUDA-graph optimiser's update, op for op torch's capturable Adam (checked on the CPU)."""
+    _graph_adam_run("cpu", monkeypatch)
+
+
+@pytest.mark.cuda
+def test_graph_adam_matches_torch_capturable_adam_on_cuda():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    _graph_adam_run("cuda")

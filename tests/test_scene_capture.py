@@ -113,3 +113,27 @@ def test_projection_matches_nerfstudio_rays_and_cameras_see_the_object():
         assert np.allclose(xy, [201.5, 37.5], atol=1e-3), xy
     picked = mod.pick_cameras(cams, np.array([0.0, 0.0, 0.25]))
     assert len(picked) == 3 and len(set(picked)) == 3
+
+
+def test_find_box_on_a_thick_soft_support():
+    """A capture's support can be a thick fuzzy layer (a mattress): the box is still found."""
+    mod = _script()
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(-1.5, 1.5, (200_000, 2)), rng.normal(0, 0.02, 200_000)]
+    d = rng.normal(size=(4000, 3))
+    apple = np.array([0.05, 0.0, 0.08]) + 0.08 * d / np.linalg.norm(d, axis=1)[:, None]
+    banana = np.c_[
+        rng.uniform(-0.35, -0.05, 4000),
+        0.25 + rng.normal(0, 0.03, 4000),
+        0.03 + np.abs(rng.normal(0, 0.02, 4000)),
+    ]
+    floaters = rng.uniform(-1.5, 1.5, (3000, 3)) + [0, 0, 0.8]
+    means = np.concatenate([floor, apple, banana, floaters])
+    res = mod.find_box(
+        means, np.full(len(means), 3.0), _orbit(np.array([0.0, 0.1, 0.06]), 0.75, 0.7), pick="round"
+    )
+    assert abs(res["support_plane"]["normal"][2]) > 0.99 and abs(res["support_plane"]["offset"]) < 0.02
+    box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
+    inside = box.within(torch.from_numpy(apple).float())
+    assert float(inside.double().mean()) > 0.95  # the apple
+    assert not box.within(torch.from_numpy(banana).float()).any()  # not the banana

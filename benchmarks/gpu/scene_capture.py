@@ -13,9 +13,10 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
 1. the training cameras' poses (transforms.json) are brought into the model frame with the run's
    ``dataparser_transforms.json`` (c2w' = transform @ c2w, translation x scale); the point closest
    to all their optical axes (least squares) is where the capture looks;
-2. opaque Gaussians (sigmoid(opacity) > 0.5) within 0.6 x the median camera distance of it are the
-   neighbourhood; its support plane is found like ``ns-cage-deform`` does (RANSAC on a dense layer,
-   normal within 30° of +z, nerfstudio's up);
+2. opaque Gaussians (sigmoid(opacity) > 0.5) in the axis-aligned cube of half-side 0.3 x the median
+   camera distance around it are the neighbourhood; its support plane is found like ``ns-cage-deform`` does (RANSAC on a dense layer,
+   normal within 30° of +z, nerfstudio's up), with inlier distances from 0.5 % to 4 % of the
+   neighbourhood's height tried in turn (a soft support such as a mattress is a thick layer);
 3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
    clusters of at least 300 Gaussians are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
@@ -35,6 +36,14 @@ import numpy as np
 import torch
 
 from cagegs_ns.select import AxisBox, OrientedBox, fit_support_plane, matrix_to_rpy
+
+NEIGHBOURHOOD = 0.3
+"""Half the side of the cube around the look-at point searched for the support and the objects, as
+a fraction of the median camera distance."""
+
+SUPPORT_THRESHOLDS = (0.005, 0.01, 0.02, 0.04)
+"""RANSAC inlier distances tried in turn for the support plane (fractions of the neighbourhood's
+height): the first that finds a plane is used."""
 
 
 def _ckpt_splats(config: Path):
@@ -88,16 +97,28 @@ def _clusters(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray
 def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
     """The box of one object on the capture's support (see the module docstring)."""
     centre = look_at_point(c2w)
-    radius = 0.6 * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+    half = NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
     opaque = 1.0 / (1.0 + np.exp(-opac_logit)) > 0.5
-    near = opaque & (np.linalg.norm(means - centre, axis=1) < radius) & np.isfinite(means).all(1)
+    finite = np.isfinite(means).all(1)
+    near = opaque & finite & (np.abs(np.where(finite[:, None], means, 0.0) - centre) < half).all(1)
     pts = means[near]
     if len(pts) < 500:
-        raise SystemExit(f"only {len(pts)} opaque Gaussians within {radius:.3g} of the look-at point")
-    region = AxisBox(tuple(pts.min(0) - 1e-6), tuple(pts.max(0) + 1e-6))
-    plane = fit_support_plane(torch.from_numpy(pts), region, up="z", threshold=0.005, low_fraction=0.7)
+        raise SystemExit(f"only {len(pts)} opaque Gaussians within {half:.3g} of the look-at point")
+    # the neighbourhood is a cube (not a ball): a support under the objects then reaches across it
+    region = AxisBox(tuple(centre - half), tuple(centre + half))
+    radius = 2 * half
+    plane = None
+    for threshold in SUPPORT_THRESHOLDS:  # a capture's support layer can be thick (a soft mattress)
+        plane = fit_support_plane(
+            torch.from_numpy(pts), region, up="z", threshold=threshold, low_fraction=0.7
+        )
+        if plane is not None:
+            break
     if plane is None:
-        raise SystemExit("no support plane near the look-at point")
+        raise SystemExit(
+            f"no support plane near the look-at point ({len(pts)} opaque Gaussians within {half:.3g}; "
+            f"RANSAC thresholds {SUPPORT_THRESHOLDS} of the neighbourhood's height all failed)"
+        )
     n = plane.normal.numpy()
     h = pts @ n - plane.offset
     band = (h > 2 * plane.tolerance) & (h < 0.5 * radius)
@@ -161,6 +182,7 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         "flags": OrientedBox.from_flags(box["center"], box["rotation"], box["scale"]).describe(),
         "look_at": centre.tolist(),
         "support_plane": plane.as_json(),
+        "support_threshold": threshold,
         "object_height": float(height),
         "picked": {k: v for k, v in chosen.items() if k in ("id", "count", "elongation", "distance")},
         "clusters": [
@@ -199,7 +221,19 @@ def cmd_find_box(args) -> None:
     splats = _ckpt_splats(config)
     c2w = model_frame_cameras(config.parent, Path(args.data))
     means, opac = splats.means.double().numpy(), splats.opacities[:, 0].double().numpy()
-    res = find_box(means, opac, c2w, args.pick)
+    try:
+        res = find_box(means, opac, c2w, args.pick)
+    except SystemExit:
+        # what find_box saw, for a look afterwards: opaque centres near the cameras' look-at point
+        centre = look_at_point(c2w)
+        reach = 4 * NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+        keep = (opac > 0) & (np.abs(np.nan_to_num(means) - centre) < reach).all(1)
+        idx = np.flatnonzero(keep)[:400_000]
+        dump = Path(args.out).with_name("find_box_failure.npz")
+        np.savez_compressed(dump, means=means[idx].astype(np.float32), opacity_logits=opac[idx].astype(np.float32),
+                            c2w=c2w, look_at=centre)  # fmt: skip
+        print(f"find-box failed; its input near the look-at point is in {dump}")
+        raise
     Path(args.out).write_text(json.dumps(res, indent=2))
     if args.plot:
         plot_box(means, opac, res, Path(args.plot))

@@ -19,7 +19,8 @@
 # OUT_DIR gets at most 8 files: scene_capture_log.txt, box.json, box.png (the box over the
 # Gaussians, top and side), checks.json, renders_full.png, renders_zoom.png, reports.json (the
 # deformations' reports and the ns-export counts), and object_export.ply (the deformed object
-# cropped by ns-export's --obb, when it is under 16 MiB).
+# cropped by ns-export's --obb, when it is under 16 MiB); when no box is found, find_box_failure.npz
+# (the opaque centres near the cameras' look-at point) instead.
 set -u
 cd "$(dirname "$0")/../.."
 OUT_DIR=$(mkdir -p "${1:?usage: scene_capture.sh OUT_DIR [DATA]}" && cd "$1" && pwd)

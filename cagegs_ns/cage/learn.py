@@ -488,22 +488,66 @@ class _CpuAdam:
                 p.addcdiv_(exp_avg, denom, value=-step_size)
 
 
+class _GraphAdam(_CpuAdam):
+    """``torch.optim.Adam(capturable=True)`` for a CUDA-graphed step: its single-tensor capturable
+    update (step counter, learning rate and bias corrections stay on the device, nothing is read
+    back), state allocated when the optimiser is built, without ``torch.optim`` and so without the
+    ``torch._dynamo`` import it costs (seconds on a cold start). Each group's ``lr`` is a device tensor,
+    set in place by the schedule."""
+
+    def __init__(self, groups: list[dict], device: torch.device, **kwargs) -> None:
+        super().__init__(groups, **kwargs)
+        for group in self.param_groups:
+            group["lr"] = torch.tensor(float(group["lr"]), device=device)
+            for p in group["params"]:
+                self.state[p] = {
+                    "step": torch.zeros((), dtype=_scalar_dtype(), device=device),
+                    "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                    "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+                }
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        for group in self.param_groups:
+            lr = group["lr"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state[p]
+                grad, exp_avg, exp_avg_sq, step_t = (
+                    p.grad,
+                    state["exp_avg"],
+                    state["exp_avg_sq"],
+                    state["step"],
+                )
+                step_t += 1
+                exp_avg.lerp_(grad, 1 - beta1)
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                bias_correction1 = 1 - torch.pow(beta1, step_t)
+                bias_correction2 = 1 - torch.pow(beta2, step_t)
+                step_size_neg = (lr / bias_correction1).neg()
+                bias_correction2_sqrt = bias_correction2.sqrt()
+                denom = (exp_avg_sq.sqrt() / (bias_correction2_sqrt * step_size_neg)).add_(
+                    self.eps / step_size_neg
+                )
+                p.addcdiv_(exp_avg, denom)
+
+
 def _scalar_dtype() -> torch.dtype:
     """The dtype of Adam's step counter (``torch.optim.optimizer._get_scalar_dtype``)."""
     return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
 
 
 def _adam(groups: list[dict], use_graph: bool, device: torch.device):
-    """Adam: on the CPU :class:`_CpuAdam`; for a CUDA-graphed step ``torch.optim.Adam`` capturable,
-    with each group's learning rate a device tensor (so that the schedule reaches the replayed step)."""
-    if not use_graph:
-        if device.type == "cpu":
-            return _CpuAdam(groups)
-        return torch.optim.Adam(groups)
-    optim = torch.optim.Adam(groups, capturable=True)
-    for g in optim.param_groups:
-        g["lr"] = torch.tensor(float(g["lr"]), device=device)
-    return optim
+    """Adam: on the CPU :class:`_CpuAdam`; for a CUDA-graphed step :class:`_GraphAdam` (capturable,
+    each group's learning rate a device tensor, so that the schedule reaches the replayed step);
+    eagerly on another device ``torch.optim.Adam``."""
+    if use_graph:
+        return _GraphAdam(groups, device)
+    if device.type == "cpu":
+        return _CpuAdam(groups)
+    return torch.optim.Adam(groups)
 
 
 def _set_lr(group: dict, value: float) -> None:
