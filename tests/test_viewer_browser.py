@@ -1,8 +1,8 @@
 """The `cagegs` viewer in a real browser: `ns-viewer` of a written run, driven by headless Chromium
 through Playwright (the system Chromium; no browser download).
 
-The page's λ slider is moved by a burst of key presses, the cage toggle clicked, editing switched on,
-a cage vertex clicked in the 3D canvas and the transform gizmo dragged with the mouse. The server
+The page's λ slider is moved by a burst of arrow-key presses, the cage toggle clicked, editing switched
+on, a cage vertex clicked in the 3D canvas and the transform gizmo dragged with the mouse. The server
 side is read from the model's `edit_state_file` (λ, cage, checksums of the means, the browser's
 camera); the drawn scene from screenshots, kept under the test's tmp_path (printed). Without CUDA the
 viewer shows the Gaussian centres as points (gsplat needs CUDA) and says so in the page.
@@ -134,11 +134,6 @@ def _control(page, label: str, css: str = ""):
     return page.locator(f"[id='{ident}'] {css}".strip())
 
 
-@pytest.mark.xfail(
-    reason="on a fresh clone the first viewer's scene canvas does not repaint after a scene change "
-    "(server state is right; passes on later runs); cause not found",
-    strict=False,
-)
 def test_viewer_in_a_browser(browser_run, tmp_path):
     config, state_file, splats, buffers = browser_run
     cuda = torch.cuda.is_available()
@@ -183,9 +178,29 @@ def test_viewer_in_a_browser(browser_run, tmp_path):
         log.close()
 
 
+def _keep_timer_ids_apart(page) -> None:
+    """Move the page's timer ids far above its animation-frame ids.
+
+    viser's keyboard camera controls (arrow keys, WASD, Q/E: the `hold-event` package) end a key hold
+    with ``clearTimeout(id)`` and also ``cancelAnimationFrame(id)`` of their 20 ms repeat timer's id.
+    Timer ids and animation-frame ids are two counters that both start at 1, so when the timer's number
+    is also the id of the frame the scene's render loop has requested, releasing the key cancels that
+    frame, and the loop never restarts (react-three-fiber still counts it as running): the canvas stops
+    drawing and stops applying the server's scene messages, which viser handles once per frame. Which
+    key release hits depends on how many frames were drawn so far, i.e. on the machine's load. The λ
+    slider below is moved with the arrow keys (each press such a release); with the timer ids 100,000
+    ahead, the frame ids cannot reach them within the test (100,000 frames are half an hour at 60 fps).
+    """
+    last = page.evaluate(
+        "() => { let id = 0; while (id < 100000) { id = setTimeout(() => {}, 0); clearTimeout(id); } return id; }"
+    )
+    assert last >= 100000
+
+
 def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
     page.goto(f"http://127.0.0.1:{port}", timeout=30000)
     page.wait_for_selector("text=Deformation λ", timeout=30000)
+    _keep_timer_ids_apart(page)
     if not cuda:
         assert page.get_by_text("Rendering needs a CUDA GPU").count() == 1
     canvas = page.locator("canvas").last  # the 3D scene's (the first one holds the rendered image)
@@ -203,22 +218,13 @@ def _drive(page, port, state_file, shots, splats, buffers, cuda) -> None:
         return path
 
     def changed_shot(name: str, ref: Path, threshold: float, timeout: float = 30.0) -> tuple[Path, float]:
-        """Screenshots until the picture differs from ``ref`` (the viewer re-renders asynchronously).
-
-        Headless Chromium does not always repaint the scene's canvas for a scene message alone; after
-        a few unchanged shots the mouse is moved over an empty corner of the canvas (as a user's
-        pointer would), which makes the page draw its next frame without changing the scene."""
+        """Screenshots until the picture differs from ``ref`` (the viewer re-renders asynchronously)."""
         deadline = time.time() + timeout
-        tries = 0
         while True:
             path = shot(name)
             diff = _diff(ref, path)
             if diff > threshold or time.time() > deadline:
                 return path, diff
-            tries += 1
-            if tries % 3 == 0:
-                x, y = box["x"] + 4 + tries % 2, box["y"] + 4
-                page.mouse.move(x, y)
 
     s_start = shot("0_start")
     # -- the λ slider: a burst of 25 key presses (each one GUI message), then the server state
