@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 import torch
-from _machine import machine_info  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _machine import machine_info, portable_command  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -158,7 +158,7 @@ def main() -> None:
     cases = [bench(n, device, args.paths, args.repeats) for n in sizes]
     result = {
         "machine": {"device": device.type, **machine_info(device)},
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "command": portable_command(["python", *sys.argv]),
         "goal_ms": {"100000": 10, "1000000": 50},
         "cases": cases,
     }

@@ -240,6 +240,21 @@ def _slider(d: dict[str, Any]) -> Table:
     return _table(["N", "SH degree", "precision", "CUDA graph", "median ms per update"], rows)
 
 
+def _edit(d: dict[str, Any]) -> Table:
+    goals = d.get("goal_ms", {})
+    names = [k for k in ("eager", "graphed", "reference") if any(k in c["paths"] for c in d["cases"])]
+    rows = []
+    for c in d["cases"]:
+        goal = goals.get(str(c["N"]))
+        rows.append(
+            [_count(c["N"]), _num(c["precompute_s"], 3)]
+            + [_num(1e3 * c["paths"][k]["median_s"], 3) if k in c["paths"] else "" for k in names]
+            + [goal if goal is not None else ""]
+        )
+    header = ["N", "cage field (s, once)"] + [f"{k} update (ms, median)" for k in names] + ["goal (ms, GPU)"]
+    return _table(header, rows)
+
+
 def _fidelity(d: dict[str, Any]) -> Table:
     out: Table = []
     for o in d["objects"]:
@@ -385,6 +400,14 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         "Viewer slider update",
         "`benchmarks/bench_slider.py`: one λ-slider update (means, covariance, SH) of N Gaussians.",
         _slider,
+    ),
+    (
+        "edit_*.json",
+        "Live cage editing",
+        "`benchmarks/bench_edit.py`: one update of the viewer's live cage edit (a new cage in; μ', J, the "
+        "fold count, covariance and SH out), after the cage field (φ and ∇φ of every centre) is built once; "
+        "`graphed` replays the update as a CUDA graph.",
+        _edit,
     ),
     (
         "fidelity_*.json",
