@@ -140,7 +140,7 @@ def test_ply_sequence_source_run_and_cage_keyframes(runs, tmp_path):
 def test_video_along_an_orbit_with_the_cpu_preview(runs, tmp_path):
     """The video plumbing (cameras, per-frame Gaussians, encoder) with the viewer's CPU preview as
     the renderer; on CUDA the same code renders with gsplat."""
-    import av
+    av = pytest.importorskip("av")
 
     from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, orbit_cameras, run_animation
     from cagegs_ns.ns.config_io import eval_setup_any_run
@@ -180,6 +180,7 @@ def test_cli_writes_a_sequence(runs, tmp_path):
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_cuda_video_along_default_orbit(runs, tmp_path):
+    pytest.importorskip("av")
     from cagegs_ns.cli.animate import AnimateCommand, run_animation
 
     run_a, _, _, _ = runs
@@ -191,3 +192,14 @@ def test_cuda_video_along_default_orbit(runs, tmp_path):
     assert Path(summary["video"]).is_file() and summary["frames"] == 5
     frame0 = read_gaussian_ply(tmp_path / "frame_0000.ply")
     assert frame0.num == 2000
+
+
+def test_video_without_pyav_is_a_clear_error_before_anything_is_written(runs, tmp_path, monkeypatch):
+    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, run_animation
+
+    run_a, _, _, _ = runs
+    monkeypatch.setitem(sys.modules, "av", None)  # import av now fails as if PyAV were missing
+    cmd = AnimateCommand(load_config=run_a, keyframes=["0:0", "1:1"], output_dir=tmp_path / "o", fps=2)
+    with pytest.raises(ValueError, match="needs PyAV"):
+        run_animation(cmd, renderer=FrameRenderer(None, None, 3))
+    assert not (tmp_path / "o").exists()

@@ -271,6 +271,14 @@ def run_animation(cmd: AnimateCommand, renderer: Optional[FrameRenderer] = None)
         raise ValueError("--device cuda but CUDA is not available")
     use_cuda = cmd.device == "cuda" or (cmd.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if use_cuda else "cpu")
+    if cmd.video and (use_cuda or renderer is not None):
+        try:  # before anything is loaded or written
+            import av  # noqa: F401
+        except ImportError as exc:
+            raise ValueError(
+                f"writing the video needs PyAV (pip install av; nerfstudio installs it): {exc}; "
+                "--no-video writes the PLY sequence alone"
+            ) from exc
     run = load_run_deformation(Path(cmd.load_config), device)
     keys = sort_keyframes([parse_keyframe(s, run.source_cage, run.deformed_verts) for s in cmd.keyframes])
     end = keys[-1].time if cmd.end_time is None else float(cmd.end_time)
