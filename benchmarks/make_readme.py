@@ -91,7 +91,12 @@ def _machine(d: dict[str, Any]) -> str:
         parts.append("load average " + " / ".join(f"{x:.2f}" for x in load))
     line = "; ".join(parts) if parts else "machine not recorded"
     command = d.get("command") or m.get("command")
-    return f"Machine: {line}." + (f" Command: `{command}`." if command else "")
+    note = d.get("note")
+    return (
+        f"Machine: {line}."
+        + (f" Command: `{command}`." if command else "")
+        + (f" Note: {note}" if note else "")
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -331,10 +336,33 @@ def _silhouette(d: dict[str, Any]) -> Table:
     ]
 
 
+def _cli(d: dict[str, Any]) -> Table:
+    stages: list[str] = []
+    for r in d["rows"]:
+        stages += [k for k in r.get("stages_s", {}) if k not in stages]
+    rows = [
+        [r["case"], _count(r["num_gaussians"]), _num(r["wall_s"], 3), _num(r["imports_s"], 3)]
+        + [_num(r["stages_s"][k], 3) if k in r.get("stages_s", {}) else "" for k in stages]
+        + [_num(r["other_s"], 3)]
+        for r in d["rows"]
+    ]
+    return _table(["from", "N", "wall (s)", "interpreter + imports (s)", *stages, "other (s)"], rows)
+
+
+def _cold_start(d: dict[str, Any]) -> Table:
+    rows = [[k, _num(v, 3)] for k, v in d.get("phases_s", {}).items()]
+    rows += [[f"  {k}", _num(v, 3)] for k, v in d.get("learn_timings_s", {}).items()]
+    return _table(["phase of a fresh process", "seconds"], rows)
+
+
 def _generic(d: Any) -> Table:
     if not isinstance(d, dict):
         return ["(not a JSON object)"]
-    scalars = [[k, v] for k, v in d.items() if isinstance(v, int | float | str | bool) and "/" not in str(v)]
+    scalars = [
+        [k, v]
+        for k, v in d.items()
+        if isinstance(v, int | float | str | bool) and "/" not in str(v) and k not in ("note", "command")
+    ]
     out = _table(["field", "value"], scalars) if scalars else []
     for key in ("rows", "cases", "runs"):
         items = d.get(key)
@@ -400,6 +428,21 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         "Viewer slider update",
         "`benchmarks/bench_slider.py`: one λ-slider update (means, covariance, SH) of N Gaussians.",
         _slider,
+    ),
+    (
+        "cli_*.json",
+        "The command's own wall clock",
+        "`benchmarks/bench_cli.py`: the real `ns-cage-deform` in a fresh process, from launch to exit, "
+        "split into interpreter and imports, each stage of the job (its report's timings) and the rest "
+        "(argument parsing, exit).",
+        _cli,
+    ),
+    (
+        "cold_start_*.json",
+        "A fresh process, phase by phase",
+        "`benchmarks/bench_cold_start.py`: what a first run in a new process pays before and during cage "
+        "learning (CUDA context, kernel load, template fit, network, optimiser, first steps, graph capture).",
+        _cold_start,
     ),
     (
         "edit_*.json",
