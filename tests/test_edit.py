@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cagegs_ns.cage.edit import CageField, EditSession, LatestWins, frozen_rows, stored_weights
+from cagegs_ns.cage.edit import CageField, EditSession, LatestWins, stored_weights
 from cagegs_ns.cage.template import icosphere
 from cagegs_ns.ops.deform import DeformSettings, compute_deformation
 from cagegs_ns.types import Cage
@@ -71,11 +71,13 @@ def test_frozen_gaussians_keep_identity_and_are_found_from_stored_buffers():
     keep[::3] = True  # a run that deformed only two thirds (an object selection)
     stored_means = torch.where(keep[:, None], x, means)
     stored_jac = torch.where(keep[:, None, None], torch.eye(3), jac)
-    found = frozen_rows(x, stored_means, stored_jac, full, target)
-    assert torch.equal(found, keep)
+    w, grad = stored_weights(x, stored_means, stored_jac, full, target)
+    assert torch.equal(w == 0, keep) and torch.equal(w[~keep], torch.ones(int((~keep).sum()), dtype=w.dtype))
+    assert not grad.any()
     # the source cage (a manual run not yet edited) freezes nothing
-    assert not frozen_rows(x, x, torch.eye(3).expand(400, 3, 3), full, cage.verts).any()
-    field = CageField(x, cage.verts, cage.faces, frozen=found)
+    assert stored_weights(x, x, torch.eye(3).expand(400, 3, 3), full, cage.verts) is None
+    field = CageField(x, cage.verts, cage.faces, weights=(w, grad))
+    assert torch.equal(field.frozen, keep)
     m, j = field.evaluate(_edited(cage, seed=5, amount=0.3))
     assert torch.equal(m[keep], x[keep])
     assert torch.equal(j[keep], torch.eye(3).expand(int(keep.sum()), 3, 3))

@@ -219,34 +219,6 @@ def _field_basis(x: Tensor, vs: Tensor, faces: Tensor, backend: str) -> Tensor:
     return basis
 
 
-def frozen_rows(
-    source_means: Tensor, deformed_means: Tensor, jacobian: Tensor, field_: CageField, verts: Tensor
-) -> Tensor:
-    """[N] bool: Gaussians the stored deformation left exactly as they were although the cage map moves them.
-
-    A run keeps some Gaussians fixed (outside its object selection, or outside the cage with
-    ``--outside keep``): their stored μ' = μ and J = I exactly, while the map of the stored cage
-    would move them. Those stay fixed while editing. (An identity cage moves nobody, so nothing is
-    frozen then.)
-
-    Args:
-        source_means: [N, 3] stored source centres.
-        deformed_means: [N, 3] stored μ' at λ = 1.
-        jacobian: [N, 3, 3] stored J at λ = 1.
-        field_: the cage field of the source centres (built without ``frozen``).
-        verts: [V, 3] the stored deformed cage.
-    """
-    eye = torch.eye(3, dtype=jacobian.dtype, device=jacobian.device)
-    identity = (deformed_means == source_means).all(-1) & (jacobian == eye).all(-1).all(-1)
-    means, jac = field_.evaluate(verts)
-    scale = float((field_.source_verts.amax(0) - field_.source_verts.amin(0)).norm())
-    tol = 1e-5 * max(scale, 1e-12)
-    moves = (means.to(source_means.dtype) - source_means).abs().amax(-1) > tol
-    if not field_.position_only:
-        moves = moves | ((jac.to(jacobian.dtype) - eye).abs().amax((-1, -2)) > 1e-5)
-    return identity & moves
-
-
 def stored_weights(
     source_means: Tensor, deformed_means: Tensor, jacobian: Tensor, field_: CageField, verts: Tensor
 ) -> Optional[tuple[Tensor, Tensor]]:
