@@ -470,11 +470,7 @@ class _CpuAdam:
                     continue
                 state = self.state.get(p)
                 if state is None:
-                    state = self.state[p] = {
-                        "step": torch.tensor(0.0, dtype=_scalar_dtype()),
-                        "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
-                        "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
-                    }
+                    state = self.state[p] = _adam_state(p, torch.device("cpu"))
                 grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
                 state["step"] += 1
                 exp_avg.lerp_(grad, 1 - beta1)
@@ -500,11 +496,7 @@ class _GraphAdam(_CpuAdam):
         for group in self.param_groups:
             group["lr"] = torch.tensor(float(group["lr"]), device=device)
             for p in group["params"]:
-                self.state[p] = {
-                    "step": torch.zeros((), dtype=_scalar_dtype(), device=device),
-                    "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
-                    "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
-                }
+                self.state[p] = _adam_state(p, device)
 
     @torch.no_grad()
     def step(self) -> None:
@@ -532,6 +524,15 @@ class _GraphAdam(_CpuAdam):
                     self.eps / step_size_neg
                 )
                 p.addcdiv_(exp_avg, denom)
+
+
+def _adam_state(p: Tensor, device: torch.device) -> dict[str, Tensor]:
+    """Adam's state of one parameter: the step counter (on ``device``) and both moments."""
+    return {
+        "step": torch.zeros((), dtype=_scalar_dtype(), device=device),
+        "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+        "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+    }
 
 
 def _scalar_dtype() -> torch.dtype:

@@ -210,6 +210,18 @@ def available(device: torch.device | str, warn: bool = True) -> bool:
         return False
 
 
+def _launch(lib: ctypes.CDLL, name: str, args: list, device: torch.device) -> None:
+    """Calls entry point ``cagegs_mvc_<name>_<cpu|cuda>`` (on CUDA on the current stream)."""
+    if device.type == "cuda":
+        with torch.cuda.device(device):
+            stream = torch.cuda.current_stream(device).cuda_stream
+            code = getattr(lib, f"cagegs_mvc_{name}_cuda")(*args, ctypes.c_void_p(stream), device.index or 0)
+        if code != 0:
+            raise RuntimeError(f"fused MVC-{name} kernel launch failed (cudaError {code})")
+    elif getattr(lib, f"cagegs_mvc_{name}_cpu")(*args, torch.get_num_threads()) != 0:
+        raise RuntimeError(f"fused MVC-{name} kernel could not start its threads")
+
+
 def map_and_jacobian(
     points: Tensor, verts: Tensor, disp: Tensor, faces: Tensor, scale: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -240,15 +252,7 @@ def map_and_jacobian(
         pts.data_ptr(), num, vs.data_ptr(), dv.data_ptr(), vs.shape[0], fc.data_ptr(), fc.shape[0],
         float(scale), mapped.data_ptr(), jac.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
     ]  # fmt: skip
-    if device.type == "cuda":
-        with torch.cuda.device(device):
-            stream = torch.cuda.current_stream(device).cuda_stream
-            code = lib.cagegs_mvc_jacobian_cuda(*args, ctypes.c_void_p(stream), device.index or 0)
-        if code != 0:
-            raise RuntimeError(f"fused MVC-Jacobian kernel launch failed (cudaError {code})")
-    else:
-        if lib.cagegs_mvc_jacobian_cpu(*args, torch.get_num_threads()) != 0:
-            raise RuntimeError("fused MVC-Jacobian kernel could not start its threads")
+    _launch(lib, "jacobian", args, device)
     return mapped, jac, wsum, flag.bool()
 
 
@@ -280,12 +284,5 @@ def basis(points: Tensor, verts: Tensor, faces: Tensor, scale: float) -> tuple[T
         pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), fc.shape[0], float(scale),
         out.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
     ]  # fmt: skip
-    if device.type == "cuda":
-        with torch.cuda.device(device):
-            stream = torch.cuda.current_stream(device).cuda_stream
-            code = lib.cagegs_mvc_basis_cuda(*args, ctypes.c_void_p(stream), device.index or 0)
-        if code != 0:
-            raise RuntimeError(f"fused MVC-basis kernel launch failed (cudaError {code})")
-    elif lib.cagegs_mvc_basis_cpu(*args, torch.get_num_threads()) != 0:
-        raise RuntimeError("fused MVC-basis kernel could not start its threads")
+    _launch(lib, "basis", args, device)
     return out, wsum, flag.bool()
