@@ -47,8 +47,9 @@ class CageField:
     to PyTorch, on the cage surface, take ``ceil(V / 3)`` passes of
     :func:`~cagegs_ns.ops.jacobian.exact_jacobian` with its surface fix-up, each displacing three
     vertices, one per axis); then :meth:`evaluate` gives μ' and J of any cage with the source's faces
-    by one matmul. Non-finite centres get zero rows (they stay where they are, J = I). Rows of ``frozen`` Gaussians are zero, so they keep μ' = μ and J = I exactly (Gaussians a
-    run did not deform: outside its selection, or outside the cage with ``--outside keep``).
+    by one matmul. Non-finite centres get zero rows (they stay where they are, J = I). Rows of
+    ``frozen`` Gaussians are zero, so they keep μ' = μ and J = I exactly (Gaussians a run did not
+    deform: outside its selection, or outside the cage with ``--outside keep``).
     ``weights`` = (w [N], ∇w [N, 3]) fades the map as a scene selection does: μ'' = x + w·(μ' − x),
     J'' = I + w·(J − I) + (μ' − x)·∇wᵀ, which is still linear in the cage (φ → w·φ,
     ∇φ → w·∇φ + ∇w·φ); w = 0 with ∇w = 0 freezes a Gaussian like ``frozen``.
