@@ -355,6 +355,19 @@ def _cold_start(d: dict[str, Any]) -> Table:
     return _table(["phase of a fresh process", "seconds"], rows)
 
 
+def _scene_example(d: dict[str, Any]) -> Table:
+    c = d["checks"]
+    rows = [
+        ["Gaussians (in the box)", f"{c['gaussians']:,} ({c['in_box']:,})"],
+        ["outside the box, changed", c["outside_box_changed"]],
+        ["floor in the box, largest move / box height", _num(c["floor_in_box_max_move_of_box_height"], 3)],
+        ["the chair's lowest point, move / box height", _num(c["object_lowest_point_move_of_box_height"], 3)],
+        ["Chamfer before → after", f"{_num(c['chamfer_before'])} → {_num(c['chamfer_after'])}"],
+        ["job (s)", _num(c["job_seconds"], 3)],
+    ]
+    return _table(["check", "value"], rows)
+
+
 def _generic(d: Any) -> Table:
     if not isinstance(d, dict):
         return ["(not a JSON object)"]
@@ -430,6 +443,13 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         _slider,
     ),
     (
+        "scene_example_*.json",
+        "An object in a scene",
+        "`benchmarks/scene_example.py`: the built-in scene (chair, floor, wall, crate) with the chair selected "
+        "by the example's oriented box, deformed onto the example's target (the example's settings).",
+        _scene_example,
+    ),
+    (
         "cli_*.json",
         "The command's own wall clock",
         "`benchmarks/bench_cli.py`: the real `ns-cage-deform` in a fresh process, from launch to exit, "
@@ -480,6 +500,10 @@ IMAGES = [
         "A known cage deformation of a trained splatfacto scene, rendered by each run's model.",
     ),
     ("grid_learned.png", "Learned cages on the same scene (`--source-filter density --outside keep`)."),
+    (
+        "scene_example.png",
+        "The built-in scene: only the selected chair changes (Gaussian centres, drawn on the CPU).",
+    ),
     ("lambda_strip.png", "The viewer's λ slider, driven as the viewer does (−0.25 … 1.25)."),
     (
         "fidelity_truck_sharp.png",
