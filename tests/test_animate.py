@@ -194,6 +194,27 @@ def test_cuda_video_along_default_orbit(runs, tmp_path):
     assert frame0.num == 2000
 
 
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_png_frames_along_default_orbit(runs, tmp_path):
+    """gsplat renders of the animated Gaussians along the default orbit: the picture changes."""
+    import numpy as np
+    from PIL import Image
+
+    from cagegs_ns.cli.animate import AnimateCommand, run_animation
+
+    run_a, _, _, _ = runs
+    cmd = AnimateCommand(
+        load_config=run_a, keyframes=["0:0", "1:1"], output_dir=tmp_path, fps=2, resolution=(160, 120),
+        device="cuda", output_format="images", orbit_turns=0.0,
+    )  # fmt: skip
+    summary = run_animation(cmd)
+    frames = [np.asarray(Image.open(tmp_path / f"frame_{i:04d}.png")) for i in range(summary["frames"])]
+    assert len(frames) == 3 and frames[0].shape == (120, 160, 3)
+    assert frames[0].std() > 1  # something was rendered
+    assert (frames[-1] != frames[0]).any()  # the deformation shows (the camera stands still)
+
+
 def test_video_without_pyav_is_a_clear_error_before_anything_is_written(runs, tmp_path, monkeypatch):
     from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, run_animation
 
@@ -203,3 +224,31 @@ def test_video_without_pyav_is_a_clear_error_before_anything_is_written(runs, tm
     with pytest.raises(ValueError, match="needs PyAV"):
         run_animation(cmd, renderer=FrameRenderer(None, None, 3))
     assert not (tmp_path / "o").exists()
+
+
+def test_png_frames_need_no_pyav(runs, tmp_path, monkeypatch):
+    """--output-format images: the rendered frames as PNGs beside the PLYs (no video encoder)."""
+    import numpy as np
+    from PIL import Image
+
+    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, orbit_cameras, run_animation
+    from cagegs_ns.ns.config_io import eval_setup_any_run
+
+    run_a, _, _, source = runs
+    _, pipeline, _, _ = eval_setup_any_run(run_a, test_mode="inference")
+    model = pipeline.model.eval()
+    model.cpu_preview = True
+    means = source.means.double()
+    cams = orbit_cameras(means.mean(0).float(), 3 * float(means.std(0).norm()), 3, 80, 48)
+    monkeypatch.setitem(sys.modules, "av", None)
+    cmd = AnimateCommand(
+        load_config=run_a, keyframes=["0:0", "1:1"], output_dir=tmp_path, fps=2, output_format="images"
+    )
+    summary = run_animation(cmd, renderer=FrameRenderer(model, cams, 3))
+    pngs = sorted(tmp_path.glob("frame_*.png"))
+    assert [p.name for p in pngs] == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+    assert summary["images"] == str(tmp_path) and "video" not in summary
+    frames = [np.asarray(Image.open(p)) for p in pngs]
+    assert frames[0].shape == (48, 80, 3)
+    assert any((f != frames[0]).any() for f in frames[1:])
+    assert len(list(tmp_path.glob("frame_*.ply"))) == 3 and not list(tmp_path.glob("*.mp4"))

@@ -1,4 +1,5 @@
-"""``ns-cage-animate``: animate a cagegs run's cage over keyframes; a PLY sequence and (on CUDA) a video.
+"""``ns-cage-animate``: animate a cagegs run's cage over keyframes; a PLY sequence and (on CUDA) a video
+or PNG frames.
 
 Keyframes are ``TIME:LAMBDA`` (the run's cage pair at λ) or ``TIME:CAGE.obj`` (a cage with the
 source cage's vertices and faces, e.g. one saved from the viewer). Between keyframes the cage moves
@@ -39,7 +40,7 @@ class AnimateCommand:
     keyframes: List[str] = field(default_factory=lambda: ["0:0", "2:1"])
     """Keyframes TIME:LAMBDA or TIME:CAGE.obj (seconds; at least one)."""
     output_dir: Path = Path("animation")
-    """Folder for frame_0000.ply ... and animation.mp4 (created)."""
+    """Folder for frame_0000.ply ... and animation.mp4 or frame_0000.png ... (created)."""
     fps: float = 24.0
     """Frames per second."""
     end_time: Optional[float] = None
@@ -47,7 +48,10 @@ class AnimateCommand:
     ply: bool = True
     """Write the PLY sequence (standard 3DGS layout)."""
     video: bool = True
-    """Render a video along the camera path (needs CUDA: gsplat)."""
+    """Render the frames along the camera path (needs CUDA: gsplat)."""
+    output_format: Literal["video", "images"] = "video"
+    """How rendered frames are written: animation.mp4 (PyAV), or frame_0000.png ... beside the PLYs
+    (as ns-render's --output-format)."""
     camera_path: Optional[Path] = None
     """A nerfstudio camera_path.json (as ns-render camera-path reads it); default: an orbit around the
     object. The animation is spread over the whole path."""
@@ -175,6 +179,27 @@ def orbit_cameras(center: Tensor, radius: float, count: int, width: int, height:
     )  # fmt: skip
 
 
+class ImageWriter:
+    """Frames (uint8 [H, W, 3]) as ``frame_0000.png`` ... in a folder, each written atomically."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.count = 0
+
+    def add(self, frame: Any) -> None:
+        import numpy as np
+        from PIL import Image
+
+        path = self.folder / f"frame_{self.count:04d}.png"
+        tmp = path.with_name(f".{path.name}.part")
+        Image.fromarray(np.ascontiguousarray(frame)).save(tmp, format="PNG")
+        tmp.replace(path)
+        self.count += 1
+
+    def close(self) -> Path:
+        return self.folder
+
+
 class VideoWriter:
     """Frames (uint8 [H, W, 3]) into an H.264 (or MPEG-4) .mp4 with PyAV, written atomically."""
 
@@ -271,13 +296,13 @@ def run_animation(cmd: AnimateCommand, renderer: Optional[FrameRenderer] = None)
         raise ValueError("--device cuda but CUDA is not available")
     use_cuda = cmd.device == "cuda" or (cmd.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if use_cuda else "cpu")
-    if cmd.video and (use_cuda or renderer is not None):
+    if cmd.video and cmd.output_format == "video" and (use_cuda or renderer is not None):
         try:  # before anything is loaded or written
             import av  # noqa: F401
         except ImportError as exc:
             raise ValueError(
                 f"writing the video needs PyAV (pip install av; nerfstudio installs it): {exc}; "
-                "--no-video writes the PLY sequence alone"
+                "--output-format images writes PNG frames instead, --no-video the PLY sequence alone"
             ) from exc
     run = load_run_deformation(Path(cmd.load_config), device)
     keys = sort_keyframes([parse_keyframe(s, run.source_cage, run.deformed_verts) for s in cmd.keyframes])
@@ -296,7 +321,10 @@ def run_animation(cmd: AnimateCommand, renderer: Optional[FrameRenderer] = None)
                 "[yellow]video skipped: rendering needs CUDA (gsplat); writing the PLY sequence[/yellow]"
             )
     if cmd.video and renderer is not None:
-        video = VideoWriter(out_dir / "animation.mp4", cmd.fps)
+        if cmd.output_format == "images":
+            video = ImageWriter(out_dir)
+        else:
+            video = VideoWriter(out_dir / "animation.mp4", cmd.fps)
     for i, splats in enumerate(animate(run.source, field_, [cage_at(keys, t) for t in times], settings)):
         if cmd.ply:
             write_gaussian_ply(out_dir / f"frame_{i:04d}.ply", splats.to("cpu"))
@@ -304,7 +332,7 @@ def run_animation(cmd: AnimateCommand, renderer: Optional[FrameRenderer] = None)
             video.add(renderer(i, splats))
     summary: Dict[str, Any] = {"frames": len(times), "fps": cmd.fps, "times": times}
     if video is not None:
-        summary["video"] = str(video.close())
+        summary["video" if cmd.output_format == "video" else "images"] = str(video.close())
     (out_dir / "animation.json").write_text(
         json.dumps({**summary, "keyframes": [{"time": k.time, "cage": k.label} for k in keys]}, indent=2)
     )
