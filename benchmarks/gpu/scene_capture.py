@@ -14,9 +14,10 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
    ``dataparser_transforms.json`` (c2w' = transform @ c2w, translation x scale); the point closest
    to all their optical axes (least squares) is where the capture looks;
 2. opaque Gaussians (sigmoid(opacity) > 0.5) in the axis-aligned cube of half-side 0.3 x the median
-   camera distance around it are the neighbourhood; its support plane is found like ``ns-cage-deform`` does (RANSAC on a dense layer,
-   normal within 30° of +z, nerfstudio's up), with inlier distances from 0.5 % to 4 % of the
-   neighbourhood's height tried in turn (a soft support such as a mattress is a thick layer);
+   camera distance around it are the neighbourhood; its support plane is found like
+   ``ns-cage-deform`` does (RANSAC on a dense layer, normal within 30° of +z, nerfstudio's up), with
+   inlier distances from 0.5 % to 4 % of the neighbourhood's height tried in turn (a soft support
+   such as a mattress is a thick layer);
 3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
    clusters of at least 300 Gaussians are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
@@ -106,7 +107,6 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         raise SystemExit(f"only {len(pts)} opaque Gaussians within {half:.3g} of the look-at point")
     # the neighbourhood is a cube (not a ball): a support under the objects then reaches across it
     region = AxisBox(tuple(centre - half), tuple(centre + half))
-    radius = 2 * half
     plane = None
     for threshold in SUPPORT_THRESHOLDS:  # a capture's support layer can be thick (a soft mattress)
         plane = fit_support_plane(
@@ -121,7 +121,7 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         )
     n = plane.normal.numpy()
     h = pts @ n - plane.offset
-    band = (h > 2 * plane.tolerance) & (h < 0.5 * radius)
+    band = (h > 2 * plane.tolerance) & (h < half)
     # Leave out the lowest tenth of the objects' heights: objects touching each other or bumps of
     # the support connect there.
     floor_cut = max(2 * plane.tolerance, 0.1 * float(np.quantile(h[band], 0.95))) if band.any() else 0.0
