@@ -201,9 +201,7 @@ def _field_basis(x: Tensor, vs: Tensor, faces: Tensor, backend: str) -> Tensor:
     n, v = int(x.shape[0]), int(vs.shape[0])
     finite = torch.isfinite(x).all(-1)
     x_safe = torch.where(finite[:, None], x, torch.zeros_like(x))
-    if backend == "native":
-        native.load(x.device)  # raises NativeBuildError with the reason
-    if backend == "torch" or not native.available(x.device):
+    if not native.use_kernel(backend, x.device):
         basis = _basis_by_passes(x_safe, vs, faces, "torch")
     else:
         scale = float((vs.amax(0) - vs.amin(0)).norm())

@@ -56,7 +56,7 @@ NATIVE_CHUNK_POINTS = {"cpu": 65_536, "cuda": 4_194_304}
 """Points per fused-kernel call when ``chunk_elements`` is not given (chunks only pace the progress
 reports: the kernel holds nothing per point-face pair)."""
 
-BACKENDS = ("auto", "native", "torch")
+BACKENDS = native.BACKENDS
 """Values of ``exact_jacobian(backend=...)`` (and of ``DeformSettings.jacobian_backend``)."""
 
 
@@ -238,8 +238,7 @@ def exact_jacobian(
         Non-finite points are left as they are: deformed = x, J = I.
     """
     _check_inputs(points, verts_src, verts_dst, faces)
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    use_native = native.use_kernel(backend, points.device)
     device = points.device
     vs = verts_src.detach().to(device=device, dtype=torch.float64)
     disp = verts_dst.detach().to(device=device, dtype=torch.float64) - vs
@@ -249,11 +248,6 @@ def exact_jacobian(
     jac = torch.empty(num, 3, 3, dtype=torch.float64, device=device)
     wsum = torch.empty(num, dtype=torch.float64, device=device)
     eye = torch.eye(3, dtype=torch.float64, device=device)
-    if backend == "native":
-        native.load(device)  # raises NativeBuildError with the reason
-        use_native = True
-    else:
-        use_native = backend == "auto" and native.available(device)
     if use_native:
         default = NATIVE_CHUNK_POINTS.get(device.type, NATIVE_CHUNK_POINTS["cuda"])
         slices = chunk_slices(num, faces.shape[0], chunk_elements or default * faces.shape[0])

@@ -210,6 +210,26 @@ def available(device: torch.device | str, warn: bool = True) -> bool:
         return False
 
 
+BACKENDS = ("auto", "native", "torch")
+"""Backends of the exact path: ``"auto"`` (the kernel when it builds, else PyTorch, with one warning),
+``"native"`` (the kernel or an error) or ``"torch"``."""
+
+
+def use_kernel(backend: str, device: torch.device | str) -> bool:
+    """Whether the exact path runs the fused kernel for ``backend`` (one of :data:`BACKENDS`) on ``device``.
+
+    Raises:
+        ValueError: an unknown backend.
+        NativeBuildError: ``"native"`` and the kernel cannot be built or loaded (the message says why).
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "native":
+        load(device)
+        return True
+    return backend == "auto" and available(device)
+
+
 def _launch(lib: ctypes.CDLL, name: str, args: list, device: torch.device) -> None:
     """Calls entry point ``cagegs_mvc_<name>_<cpu|cuda>`` (on CUDA on the current stream)."""
     if device.type == "cuda":
