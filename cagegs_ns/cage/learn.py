@@ -452,6 +452,13 @@ class _CpuAdam:
         self.betas, self.eps = betas, eps
         self.state: dict[Tensor, dict[str, Tensor]] = {}
 
+    def _with_grads(self):
+        """(learning rate, parameter) of every parameter that has a gradient, group by group."""
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is not None:
+                    yield group["lr"], p
+
     def zero_grad(self, set_to_none: bool = True) -> None:
         for group in self.param_groups:
             for p in group["params"]:
@@ -463,25 +470,21 @@ class _CpuAdam:
     @torch.no_grad()
     def step(self) -> None:
         beta1, beta2 = self.betas
-        for group in self.param_groups:
-            lr = group["lr"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state.get(p)
-                if state is None:
-                    state = self.state[p] = _adam_state(p, torch.device("cpu"))
-                grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
-                state["step"] += 1
-                exp_avg.lerp_(grad, 1 - beta1)
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-                step = state["step"].item()
-                bias_correction1 = 1 - beta1**step
-                bias_correction2 = 1 - beta2**step
-                step_size = lr / bias_correction1
-                bias_correction2_sqrt = bias_correction2**0.5
-                denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
-                p.addcdiv_(exp_avg, denom, value=-step_size)
+        for lr, p in self._with_grads():
+            state = self.state.get(p)
+            if state is None:
+                state = self.state[p] = _adam_state(p, torch.device("cpu"))
+            grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
+            state["step"] += 1
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            step = state["step"].item()
+            bias_correction1 = 1 - beta1**step
+            bias_correction2 = 1 - beta2**step
+            step_size = lr / bias_correction1
+            bias_correction2_sqrt = bias_correction2**0.5
+            denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+            p.addcdiv_(exp_avg, denom, value=-step_size)
 
 
 class _GraphAdam(_CpuAdam):
@@ -501,29 +504,25 @@ class _GraphAdam(_CpuAdam):
     @torch.no_grad()
     def step(self) -> None:
         beta1, beta2 = self.betas
-        for group in self.param_groups:
-            lr = group["lr"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state[p]
-                grad, exp_avg, exp_avg_sq, step_t = (
-                    p.grad,
-                    state["exp_avg"],
-                    state["exp_avg_sq"],
-                    state["step"],
-                )
-                step_t += 1
-                exp_avg.lerp_(grad, 1 - beta1)
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-                bias_correction1 = 1 - torch.pow(beta1, step_t)
-                bias_correction2 = 1 - torch.pow(beta2, step_t)
-                step_size_neg = (lr / bias_correction1).neg()
-                bias_correction2_sqrt = bias_correction2.sqrt()
-                denom = (exp_avg_sq.sqrt() / (bias_correction2_sqrt * step_size_neg)).add_(
-                    self.eps / step_size_neg
-                )
-                p.addcdiv_(exp_avg, denom)
+        for lr, p in self._with_grads():
+            state = self.state[p]
+            grad, exp_avg, exp_avg_sq, step_t = (
+                p.grad,
+                state["exp_avg"],
+                state["exp_avg_sq"],
+                state["step"],
+            )
+            step_t += 1
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            bias_correction1 = 1 - torch.pow(beta1, step_t)
+            bias_correction2 = 1 - torch.pow(beta2, step_t)
+            step_size_neg = (lr / bias_correction1).neg()
+            bias_correction2_sqrt = bias_correction2.sqrt()
+            denom = (exp_avg_sq.sqrt() / (bias_correction2_sqrt * step_size_neg)).add_(
+                self.eps / step_size_neg
+            )
+            p.addcdiv_(exp_avg, denom)
 
 
 def _adam_state(p: Tensor, device: torch.device) -> dict[str, Tensor]:
