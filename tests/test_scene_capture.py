@@ -137,3 +137,30 @@ def test_find_box_on_a_thick_soft_support():
     inside = box.within(torch.from_numpy(apple).float())
     assert float(inside.double().mean()) > 0.95  # the apple
     assert not box.within(torch.from_numpy(banana).float()).any()  # not the banana
+
+
+def test_find_box_on_a_support_that_ends_near_the_object():
+    """A mattress whose edge runs through the searched neighbourhood (it does not reach across it, as
+    the RANSAC fit asks): the densest-layer search still finds it, and the apple's box."""
+    mod = _script()
+    rng = np.random.default_rng(1)
+    floor = np.c_[rng.uniform(-1.5, 0.1, (150_000, 1)), rng.uniform(-1.5, 1.5, (150_000, 1)),
+                  rng.normal(0, 0.01, 150_000)]  # fmt: skip
+    d = rng.normal(size=(4000, 3))
+    apple = np.array([-0.12, 0.0, 0.08]) + 0.08 * d / np.linalg.norm(d, axis=1)[:, None]
+    room_floor = np.c_[rng.uniform(0.3, 1.5, (20_000, 2)), np.full(20_000, -0.5)]
+    means = np.concatenate([floor, apple, room_floor])
+    c2w = _orbit(np.array([-0.1, 0.0, 0.06]), 0.75, 0.7)
+    centre = mod.look_at_point(c2w)
+    half = mod.NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+    near = (np.abs(means - centre) < half).all(1)
+    region = mod.AxisBox(tuple(centre - half), tuple(centre + half))
+    for t in mod.SUPPORT_THRESHOLDS:  # the case the fallback is for: RANSAC finds no support here
+        assert mod.fit_support_plane(torch.from_numpy(means[near]), region, up="z", threshold=t,
+                                     low_fraction=0.7) is None  # fmt: skip
+    res = mod.find_box(means, np.full(len(means), 3.0), c2w, pick="round")
+    assert res["support_threshold"] == "densest layer"
+    assert res["support_plane"]["normal"][2] > 0.999 and abs(res["support_plane"]["offset"]) < 0.01
+    box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
+    assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
+    assert mod.densest_layer(np.random.default_rng(2).uniform(-1, 1, (5000, 3)), np.zeros(3), 1.0) is None

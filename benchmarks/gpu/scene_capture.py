@@ -17,7 +17,8 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
    camera distance around it are the neighbourhood; its support plane is found like
    ``ns-cage-deform`` does (RANSAC on a dense layer, normal within 30° of +z, nerfstudio's up), with
    inlier distances from 0.5 % to 4 % of the neighbourhood's height tried in turn (a soft support
-   such as a mattress is a thick layer);
+   such as a mattress is a thick layer); when none of them finds one (a support whose edge runs
+   through the cube), the densest thin layer within 30° of level below the look-at point;
 3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
    clusters of at least 300 Gaussians are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cagegs_ns.select import AxisBox, OrientedBox, fit_support_plane, matrix_to_rpy
+from cagegs_ns.select import AxisBox, OrientedBox, SupportPlane, fit_support_plane, matrix_to_rpy
 
 NEIGHBOURHOOD = 0.3
 """Half the side of the cube around the look-at point searched for the support and the objects, as
@@ -95,6 +96,58 @@ def _clusters(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray
     return labels
 
 
+def _cap_directions(max_tilt_deg: float, count: int) -> np.ndarray:
+    """[K, 3] unit vectors spread evenly (Fibonacci) over the cap within max_tilt_deg of +z."""
+    k = np.arange(count) + 0.5
+    cos_min = math.cos(math.radians(max_tilt_deg))
+    z = 1.0 - (1.0 - cos_min) * k / count
+    r = np.sqrt(1.0 - z * z)
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def densest_layer(
+    pts: np.ndarray,
+    centre: np.ndarray,
+    half: float,
+    max_tilt_deg: float = 30.0,
+    bin_fraction: float = 0.01,
+    min_fraction: float = 0.05,
+) -> SupportPlane | None:
+    """The support as the densest thin layer of the neighbourhood, or None.
+
+    A Hough search: for directions within ``max_tilt_deg`` of +z, the heights of the points along
+    the direction are binned (bins of ``bin_fraction`` x the cube's side); the direction and bin with
+    the most points win, and the plane is refitted by least squares on the points within two bins of
+    it. Unlike the RANSAC fit it does not ask the support to reach across the neighbourhood, so a
+    support that ends inside it (the edge of a mattress, of a table) is still found; it asks that the
+    layer hold at least ``min_fraction`` of the points and lie below the look-at point.
+    """
+    rel = pts - centre
+    width = bin_fraction * 2 * half
+    best = (0, None, 0.0)
+    for d in _cap_directions(max_tilt_deg, 600):
+        h = rel @ d
+        counts = np.bincount(np.floor((h + half * 2) / width).astype(np.int64).clip(0))
+        i = int(counts.argmax())
+        if counts[i] > best[0]:
+            best = (int(counts[i]), d, (i + 0.5) * width - half * 2)
+    count, d, level = best
+    if d is None or count < min_fraction * len(pts) or level > 0:
+        return None
+    near = np.abs(rel @ d - level) < 2 * width
+    layer = pts[near]
+    mean = layer.mean(0)
+    normal = np.linalg.svd(layer - mean, full_matrices=False)[2][2]
+    normal = normal if normal[2] > 0 else -normal
+    offset = float(mean @ normal)
+    resid = layer @ normal - offset
+    mad = float(np.median(np.abs(resid - np.median(resid))))
+    tolerance = max(width, 3 * 1.4826 * mad)
+    axis = "+z"
+    return SupportPlane(torch.from_numpy(normal.copy()), offset, tolerance, int(near.sum()), axis)
+
+
 def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
     """The box of one object on the capture's support (see the module docstring)."""
     centre = look_at_point(c2w)
@@ -114,10 +167,14 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         )
         if plane is not None:
             break
+    if plane is None:  # e.g. a support that ends inside the cube (a mattress's edge, a table's)
+        plane = densest_layer(pts, centre, half)
+        threshold = "densest layer"
     if plane is None:
         raise SystemExit(
             f"no support plane near the look-at point ({len(pts)} opaque Gaussians within {half:.3g}; "
-            f"RANSAC thresholds {SUPPORT_THRESHOLDS} of the neighbourhood's height all failed)"
+            f"RANSAC thresholds {SUPPORT_THRESHOLDS} of the neighbourhood's height and the densest-layer "
+            "search all failed)"
         )
     n = plane.normal.numpy()
     h = pts @ n - plane.offset
