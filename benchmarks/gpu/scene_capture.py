@@ -332,8 +332,9 @@ def cmd_check(args) -> None:
     h_src = src.means.double() @ n - off
     support = inside & (h_src <= tol)
     obj = inside & (h_src > tol)
-    height = float(box.size[2])
-    out = {"box": box_json["flags"], "in_box": int(inside.sum()), "support": int(support.sum()), "runs": {}}
+    # the box's extent along the support normal (find-box puts its z there; a given box may not)
+    height = float((box.size.double() * (box.rotation_matrix.double().T @ n).abs()).sum())
+    out = {"box": box.describe(), "in_box": int(inside.sum()), "support": int(support.sum()), "runs": {}}
     for label, cfg in _runs(args.run):
         d = _ckpt_splats(cfg)
         same = all(
