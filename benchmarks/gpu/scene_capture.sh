@@ -15,7 +15,8 @@
 #      data folder DATA lies in: <data>/meshes/mug/mujoco_mug.obj, y up), and a manual edit
 #      (the learned source cage squashed to 0.6 of its height and widened 1.25x about its base);
 #   4. checks (outside-box Gaussians bitwise equal, support and base displacement), renders of
-#      training cameras before/after with zooms on the contact region, ns-export of each run.
+#      training cameras before/after with zooms on the contact region, ns-export of the mug run
+#      (EXPORT_FULL=0 skips it) and of the deformed object alone (cropped by the box).
 # OUT_DIR gets at most 8 files: scene_capture_log.txt, box.json, box.png (the box over the
 # Gaussians, top and side), checks.json, renders_full.png, renders_zoom.png, reports.json (the
 # deformations' reports and the ns-export counts), and object_export.ply (the deformed object
@@ -107,7 +108,9 @@ run $PY benchmarks/gpu/scene_capture.py check "$SRC" "$BOX" "$OUT_DIR/checks.jso
 run $PY benchmarks/gpu/scene_capture.py render "$BOX" "$OUT_DIR/renders" \
   --run "source=$SRC" --run "mug=$MUG" --run "squash=$SQUASH"
 EXPORTS=()
-for pair in "mug=$MUG"; do  # the nerfstudio PLY writer is slow: one whole run
+FULL=("mug=$MUG")
+[ "${EXPORT_FULL:-1}" = 1 ] || FULL=()  # EXPORT_FULL=0: only the object, cropped
+for pair in "${FULL[@]}"; do  # the nerfstudio PLY writer is slow: one whole run
   label=${pair%%=*}; cfg=${pair#*=}
   run ns-export gaussian-splat --load-config "$cfg" --output-dir "$WORK/export_$label" && EXPORTS+=("$label=$WORK/export_$label/splat.ply")
 done
