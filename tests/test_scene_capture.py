@@ -164,3 +164,37 @@ def test_find_box_on_a_support_that_ends_near_the_object():
     box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
     assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
     assert mod.densest_layer(np.random.default_rng(2).uniform(-1, 1, (5000, 3)), np.zeros(3), 1.0) is None
+
+
+def test_check_of_a_given_box_with_a_y_up_support(tmp_path, monkeypatch):
+    """``check`` with a box given by its flags (no find-box fields) whose support normal is the box's
+    y axis: heights are measured along that normal, the outside-box test is bitwise."""
+    mod = _script()
+    splats, labels, box = make_scene()
+    obb = OrientedBox.from_flags(box["center"], box["rotation"], box["scale"])
+    inside = obb.within(splats.means)
+    lifted = (labels == 1) & inside  # the object: squashed to 0.8 of its height
+    means = splats.means.clone()
+    means[lifted, 1] *= 0.8
+    squashed = splats.replace(means=means)
+    moved_outside = splats.means.clone()
+    moved_outside[torch.nonzero(~inside)[0, 0], 0] += 1e-6
+    runs = {"src": splats, "squash": squashed, "bad": splats.replace(means=moved_outside)}
+    monkeypatch.setattr(mod, "_ckpt_splats", lambda cfg: runs[Path(cfg).name])
+    plane = {"normal": [0.0, 1.0, 0.0], "offset": 0.0, "tolerance": 0.01, "inliers": 1, "box_axis": "+y"}
+    (tmp_path / "box.json").write_text(json.dumps({**box, "given": True, "support_plane": plane}))
+    mod.cmd_check(Namespace(source="src", box=tmp_path / "box.json", out=tmp_path / "checks.json",
+                            run=["squash=squash", "bad=bad"]))  # fmt: skip
+    out = json.loads((tmp_path / "checks.json").read_text())
+    assert out["box"] == obb.describe()
+    good, bad = out["runs"]["squash"], out["runs"]["bad"]
+    assert good["outside_box_bitwise_equal"] and not bad["outside_box_bitwise_equal"]
+    assert abs(float(obb.rotation_matrix[1, 1])) > 0.999  # the fixture's box turns about y only
+    height_along_y = float(obb.size[1])
+    # the support layer (height <= 0.01): the floor, and the object's lowest points, squashed by 0.8
+    assert 0 < good["support_max_displacement_over_box_height"] <= 0.2 * 0.01 / height_along_y + 1e-9
+    assert good["object_height_after"] == pytest.approx(0.8 * good["object_height_before"], rel=1e-6)
+    lowest = good["object_lowest_before"]
+    assert good["object_lowest_moved_over_box_height"] == pytest.approx(
+        0.2 * lowest / height_along_y, rel=1e-5
+    )
