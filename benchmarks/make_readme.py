@@ -349,6 +349,25 @@ def _cli(d: dict[str, Any]) -> Table:
     return _table(["from", "N", "wall (s)", "interpreter + imports (s)", *stages, "other (s)"], rows)
 
 
+def _paper(d: dict[str, Any]) -> Table:
+    rows_in = d["rows"]
+    stages: list[str] = []
+    for r in rows_in.values():
+        stages += [k for k in r.get("stages_s", {}) if k not in stages]
+    flags = " ".join(d.get("paper_flags", []))
+    rows = [
+        [f"{label} (`{flags}`)" if label == "paper" else "ours (defaults)", _num(r["wall_s"], 3)]
+        + [_num(r["stages_s"][k], 3) if k in r.get("stages_s", {}) else "" for k in stages]
+        for label, r in rows_in.items()
+    ]
+    return _table(["settings", "wall (s)", *stages], rows) + [
+        "",
+        f"{_count(d['num_gaussians'])} Gaussians, a fresh process each; the paper's settings take "
+        f"{_num(d['paper_over_ours_wall'], 3)}× our wall clock here. The paper reports about "
+        f"{d['paper_reported_s'] / 60:.0f} min on an {d['paper_reported_hardware']}.",
+    ]
+
+
 def _cold_start(d: dict[str, Any]) -> Table:
     rows = [[k, _num(v, 3)] for k, v in d.get("phases_s", {}).items()]
     rows += [[f"  {k}", _num(v, 3)] for k, v in d.get("learn_timings_s", {}).items()]
@@ -456,6 +475,13 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         "split into interpreter and imports, each stage of the job (its report's timings) and the rest "
         "(argument parsing, exit).",
         _cli,
+    ),
+    (
+        "paper_*.json",
+        "The paper's settings against ours",
+        "`benchmarks/bench_paper.py`: the same job (the procedural splat as a .ply, the procedural target), "
+        "the real command, with the paper's settings and with ours.",
+        _paper,
     ),
     (
         "cold_start_*.json",

@@ -35,3 +35,25 @@ def test_unknown_results_get_a_generic_table(tmp_path):
     text = _make_readme().render(tmp_path)
     assert "## Other results" in text and "| quiet | 1.5 |" in text and "CPU, 4 cores" in text
     assert "## Viewer slider update" in text and "| 1k | 3 | float32 | — | 2 |" in text
+
+
+def test_paper_comparison_shows_both_wall_clocks(tmp_path):
+    row = {"wall_s": 31.7, "stages_s": {"cage": 23.7, "deform": 5.03}}
+    (tmp_path / "paper_x.json").write_text(
+        json.dumps(
+            {
+                "machine": {"cpu_model": "CPU", "cpu_cores": 2},
+                "num_gaussians": 200_000,
+                "paper_flags": ["--preset", "paper"],
+                "paper_reported_s": 480.0,
+                "paper_reported_hardware": "RTX 3090",
+                "paper_over_ours_wall": 0.946,
+                "rows": {"ours": row, "paper": {"wall_s": 30.0, "stages_s": {"cage": 21.8}}},
+            }
+        )
+    )
+    text = _make_readme().render(tmp_path)
+    assert "## The paper's settings against ours" in text
+    assert "| ours (defaults) | 31.7 | 23.7 | 5.03 |" in text
+    assert "| paper (`--preset paper`) | 30 | 21.8 |  |" in text
+    assert "0.946× our wall clock" in text and "8 min on an RTX 3090" in text
