@@ -198,3 +198,25 @@ def test_check_of_a_given_box_with_a_y_up_support(tmp_path, monkeypatch):
     assert good["object_lowest_moved_over_box_height"] == pytest.approx(
         0.2 * lowest / height_along_y, rel=1e-5
     )
+
+
+def test_find_box_skips_a_dense_floater_over_the_support():
+    """A dense round floater hovering over the mattress (splatfacto from random points makes such
+    blobs) is no object: the round pick is still the apple, which stands on the support."""
+    mod = _script()
+    rng = np.random.default_rng(3)
+    floor = np.c_[rng.uniform(-1.5, 1.5, (200_000, 2)), rng.normal(0, 0.01, 200_000)]
+    d = rng.normal(size=(4000, 3))
+    apple = np.array([0.05, 0.0, 0.08]) + 0.08 * d / np.linalg.norm(d, axis=1)[:, None]
+    apple[:, :2] *= [1.0, 0.85]  # a slightly oval footprint: the floater below is rounder
+    d = rng.normal(size=(3000, 3))
+    floater = np.array([-0.15, 0.2, 0.3]) + 0.04 * d / np.linalg.norm(d, axis=1)[:, None]
+    means = np.concatenate([floor, apple, floater])
+    c2w = _orbit(np.array([0.0, 0.1, 0.06]), 0.75, 0.7)
+    res = mod.find_box(means, np.full(len(means), 3.0), c2w, pick="round")
+    box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
+    assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
+    assert not box.within(torch.from_numpy(floater).float()).any()
+    assert len(res["clusters"]) == 1  # the floater was not counted as an object
+    assert not mod._stands(np.array([0.26, 0.3, 0.34]), floor_cut=0.02)
+    assert mod._stands(np.array([0.021, 0.1, 0.16]), floor_cut=0.02)

@@ -20,7 +20,8 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
    such as a mattress is a thick layer); when none of them finds one (a support whose edge runs
    through the cube), the densest thin layer within 30° of level below the look-at point;
 3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
-   clusters of at least 300 Gaussians are objects; ``--pick round`` takes the one whose footprint is
+   clusters of at least 300 Gaussians that stand on the support (their lowest points reach down to
+   it; a floater hovers) are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
 4. the box: z along the plane normal, x along the cluster's main horizontal axis, 1.4 x the cluster's
    horizontal extent, from 0.25 x its height under the support plane to 0.25 x its height above its
@@ -148,6 +149,13 @@ def densest_layer(
     return SupportPlane(torch.from_numpy(normal.copy()), offset, tolerance, int(near.sum()), axis)
 
 
+def _stands(heights: np.ndarray, floor_cut: float, reach: float = 0.2) -> bool:
+    """Whether a cluster (its heights above the support) stands on the support: its lowest
+    percentile lies within ``reach`` x its height span of the cut under the clusters."""
+    low, top = float(np.quantile(heights, 0.01)), float(heights.max())
+    return low <= floor_cut + reach * max(top - floor_cut, 0.0)
+
+
 def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
     """The box of one object on the capture's support (see the module docstring)."""
     centre = look_at_point(c2w)
@@ -182,12 +190,17 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     # Leave out the lowest tenth of the objects' heights: objects touching each other or bumps of
     # the support connect there.
     floor_cut = max(2 * plane.tolerance, 0.1 * float(np.quantile(h[band], 0.95))) if band.any() else 0.0
-    above = pts[band & (h > floor_cut)]
+    keep = band & (h > floor_cut)
+    above, h_above = pts[keep], h[keep]
     labels = _clusters(above)
     ids, counts = np.unique(labels, return_counts=True)
     objects = [i for i, c in zip(ids, counts, strict=True) if c >= 300]
     if not objects:
         raise SystemExit("no object cluster above the support plane")
+    # An object stands on the support: its lowest points reach down to the cut (a floater, however
+    # dense and round, hovers above it). Clusters that do not stand are only used when none does.
+    standing = [i for i in objects if _stands(h_above[labels == i], floor_cut)]
+    objects = standing or objects
     # the frame: z = plane normal, x along a horizontal axis
     ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     ex = ref - (ref @ n) * n
