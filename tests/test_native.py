@@ -10,7 +10,7 @@ import trimesh
 
 from cagegs_ns.cage.known_map import wavy_cage_map as _bend
 from cagegs_ns.ops import native
-from cagegs_ns.ops.jacobian import _bbox_diagonal, _map_and_jacobian_raw, exact_jacobian
+from cagegs_ns.ops.jacobian import _map_and_jacobian_raw, bbox_diagonal, exact_jacobian
 
 F64 = torch.float64
 
@@ -43,7 +43,7 @@ def test_kernel_matches_pytorch_inside_and_outside(device, cpu_kernel):
     if device.type == "cuda" and not native.available(device, warn=False):
         pytest.fail(f"CUDA is present but the CUDA kernel did not build: {native._ERRORS}")
     m, j, w, flag = native.map_and_jacobian(
-        pts.to(device), verts.to(device), disp.to(device), faces.to(device), float(_bbox_diagonal(verts))
+        pts.to(device), verts.to(device), disp.to(device), faces.to(device), float(bbox_diagonal(verts))
     )
     m, j, w, flag = m.cpu(), j.cpu(), w.cpu(), flag.cpu()
     assert not on_ref.any() and not flag.any()
@@ -123,7 +123,7 @@ def test_kernel_is_at_least_as_accurate_where_the_two_disagree(cpu_kernel):
     disp = _bend(verts) - verts
     pts = _points(3000, seed=1, radius=1.4)
     _, j_ref, w_ref, _ = _map_and_jacobian_raw(pts, verts, disp, faces)
-    _, j, _, _ = native.map_and_jacobian(pts, verts, disp, faces, float(_bbox_diagonal(verts)))
+    _, j, _, _ = native.map_and_jacobian(pts, verts, disp, faces, float(bbox_diagonal(verts)))
     inside = (w_ref > 0).nonzero().squeeze(1)
     gap = (j - j_ref).abs().amax((1, 2))[inside]
     worst = inside[gap.argsort(descending=True)[:3]]
@@ -146,9 +146,7 @@ def test_surface_points_are_flagged_and_fixed_like_pytorch(cpu_kernel):
     pts = torch.cat(
         [verts[:5], tri.mean(1), 0.5 * (tri[:, 0] + tri[:, 1]), tri.mean(1) - 1e-9 * normal, inner]
     )
-    _, _, _, flag = native.map_and_jacobian(
-        pts, verts, verts_dst - verts, faces, float(_bbox_diagonal(verts))
-    )
+    _, _, _, flag = native.map_and_jacobian(pts, verts, verts_dst - verts, faces, float(bbox_diagonal(verts)))
     assert flag[:15].all() and not flag[20:].any()
     got = exact_jacobian(pts, verts, verts_dst, faces, backend="native")
     ref = exact_jacobian(pts, verts, verts_dst, faces, backend="torch")
@@ -274,7 +272,7 @@ def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, 
         pytest.fail(f"CUDA is present but the CUDA kernel did not build: {native._ERRORS}")
     verts, faces = _lumpy_cage()
     pts = _points(2000, seed=3, radius=1.4)
-    scale = float(_bbox_diagonal(verts))
+    scale = float(bbox_diagonal(verts))
     basis, wsum, flag = native.basis(pts.to(device), verts.to(device), faces.to(device), scale)
     basis, wsum, flag = basis.cpu(), wsum.cpu(), flag.cpu()
     assert basis.shape == (2000, 4, verts.shape[0]) and not flag.any()
@@ -302,5 +300,5 @@ def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, 
 def test_basis_kernel_flags_surface_points(cpu_kernel):
     verts, faces = _lumpy_cage()
     pts = torch.cat([verts[:3], verts[faces[:2]].mean(1), _points(10, seed=4, radius=0.3)])
-    _, _, flag = native.basis(pts, verts, faces, float(_bbox_diagonal(verts)))
+    _, _, flag = native.basis(pts, verts, faces, float(bbox_diagonal(verts)))
     assert flag[:5].all() and not flag[5:].any()

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from cagegs_ns.ops import native
 from cagegs_ns.ops.covariance import det3
-from cagegs_ns.ops.jacobian import exact_jacobian
+from cagegs_ns.ops.jacobian import bbox_diagonal, exact_jacobian
 
 logger = logging.getLogger(__name__)
 
@@ -204,7 +204,7 @@ def _field_basis(x: Tensor, vs: Tensor, faces: Tensor, backend: str) -> Tensor:
     if not native.use_kernel(backend, x.device):
         basis = _basis_by_passes(x_safe, vs, faces, "torch")
     else:
-        scale = float((vs.amax(0) - vs.amin(0)).norm())
+        scale = float(bbox_diagonal(vs))
         basis = torch.empty(n, 4, v, dtype=torch.float64, device=x.device)
         step = max(1, BASIS_CHUNK_ELEMENTS // (4 * v))
         for start in range(0, n, step):

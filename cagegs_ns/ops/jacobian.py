@@ -75,7 +75,9 @@ def _check_inputs(points: Tensor, verts_src: Tensor, verts_dst: Tensor, faces: T
         raise ValueError(f"faces index vertices outside 0..{verts_src.shape[0] - 1}")
 
 
-def _bbox_diagonal(verts: Tensor) -> Tensor:
+def bbox_diagonal(verts: Tensor) -> Tensor:
+    """The cage's bounding-box diagonal: the scale of the fused kernel's and the surface fix-up's
+    tolerances."""
     return (verts.amax(0) - verts.amin(0)).norm().clamp(min=1e-300)
 
 
@@ -167,7 +169,7 @@ def _map_and_jacobian(
         return mapped, jac, wsum, 0
     idx = bad.nonzero().squeeze(1)
     x = points[idx]
-    scale = _bbox_diagonal(verts_src)
+    scale = bbox_diagonal(verts_src)
     inward = _inward_directions(x, verts_src, faces, scale)
     fixed_jac = torch.eye(3, dtype=jac.dtype, device=jac.device).expand(idx.shape[0], 3, 3).clone()
     fixed_map = mapped[idx]
@@ -251,7 +253,7 @@ def exact_jacobian(
     if use_native:
         default = NATIVE_CHUNK_POINTS.get(device.type, NATIVE_CHUNK_POINTS["cuda"])
         slices = chunk_slices(num, faces.shape[0], chunk_elements or default * faces.shape[0])
-        scale = float(_bbox_diagonal(vs))
+        scale = float(bbox_diagonal(vs))
     else:
         slices = chunk_slices(num, faces.shape[0], chunk_elements or default_chunk_elements(device))
     num_fixed = 0
