@@ -190,10 +190,10 @@ class ImageWriter:
         import numpy as np
         from PIL import Image
 
-        path = self.folder / f"frame_{self.count:04d}.png"
-        tmp = path.with_name(f".{path.name}.part")
-        Image.fromarray(np.ascontiguousarray(frame)).save(tmp, format="PNG")
-        tmp.replace(path)
+        from cagegs_ns.io.atomic import atomic_open
+
+        with atomic_open(self.folder / f"frame_{self.count:04d}.png", "wb") as f:
+            Image.fromarray(np.ascontiguousarray(frame)).save(f, format="PNG")
         self.count += 1
 
     def close(self) -> Path:
