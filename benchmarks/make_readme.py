@@ -336,13 +336,25 @@ def _silhouette(d: dict[str, Any]) -> Table:
     ]
 
 
+def _stage_names(rows: list[dict[str, Any]]) -> list[str]:
+    """The job stages timed in any of the command runs ``rows`` (their ``stages_s``), in order."""
+    names: list[str] = []
+    for r in rows:
+        names += [k for k in r.get("stages_s", {}) if k not in names]
+    return names
+
+
+def _stage_cells(row: dict[str, Any], names: list[str]) -> list[str]:
+    """One command run's stage seconds under ``names`` (blank where it did not time that stage)."""
+    stages = row.get("stages_s", {})
+    return [_num(stages[k], 3) if k in stages else "" for k in names]
+
+
 def _cli(d: dict[str, Any]) -> Table:
-    stages: list[str] = []
-    for r in d["rows"]:
-        stages += [k for k in r.get("stages_s", {}) if k not in stages]
+    stages = _stage_names(d["rows"])
     rows = [
         [r["case"], _count(r["num_gaussians"]), _num(r["wall_s"], 3), _num(r["imports_s"], 3)]
-        + [_num(r["stages_s"][k], 3) if k in r.get("stages_s", {}) else "" for k in stages]
+        + _stage_cells(r, stages)
         + [_num(r["other_s"], 3)]
         for r in d["rows"]
     ]
@@ -350,15 +362,12 @@ def _cli(d: dict[str, Any]) -> Table:
 
 
 def _paper(d: dict[str, Any]) -> Table:
-    rows_in = d["rows"]
-    stages: list[str] = []
-    for r in rows_in.values():
-        stages += [k for k in r.get("stages_s", {}) if k not in stages]
+    stages = _stage_names(list(d["rows"].values()))
     flags = " ".join(d.get("paper_flags", []))
     rows = [
         [f"{label} (`{flags}`)" if label == "paper" else "ours (defaults)", _num(r["wall_s"], 3)]
-        + [_num(r["stages_s"][k], 3) if k in r.get("stages_s", {}) else "" for k in stages]
-        for label, r in rows_in.items()
+        + _stage_cells(r, stages)
+        for label, r in d["rows"].items()
     ]
     return _table(["settings", "wall (s)", *stages], rows) + [
         "",
