@@ -151,8 +151,7 @@ def test_find_box_on_a_support_that_ends_near_the_object():
     room_floor = np.c_[rng.uniform(0.3, 1.5, (20_000, 2)), np.full(20_000, -0.5)]
     means = np.concatenate([floor, apple, room_floor])
     c2w = _orbit(np.array([-0.1, 0.0, 0.06]), 0.75, 0.7)
-    centre = mod.look_at_point(c2w)
-    half = mod.NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+    centre, half = mod.neighbourhood(c2w)
     near = (np.abs(means - centre) < half).all(1)
     region = mod.AxisBox(tuple(centre - half), tuple(centre + half))
     for t in mod.SUPPORT_THRESHOLDS:  # the case the fallback is for: RANSAC finds no support here

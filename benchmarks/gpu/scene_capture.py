@@ -82,6 +82,13 @@ def look_at_point(c2w: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
+def neighbourhood(c2w: np.ndarray) -> tuple[np.ndarray, float]:
+    """The cameras' look-at point and the half-side of the cube around it that find-box searches
+    (:data:`NEIGHBOURHOOD` x the median camera distance to it)."""
+    centre = look_at_point(c2w)
+    return centre, NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+
+
 def _clusters(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -158,8 +165,7 @@ def _stands(heights: np.ndarray, floor_cut: float, reach: float = 0.2) -> bool:
 
 def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
     """The box of one object on the capture's support (see the module docstring)."""
-    centre = look_at_point(c2w)
-    half = NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
+    centre, half = neighbourhood(c2w)
     opaque = 1.0 / (1.0 + np.exp(-opac_logit)) > 0.5
     finite = np.isfinite(means).all(1)
     near = opaque & finite & (np.abs(np.where(finite[:, None], means, 0.0) - centre) < half).all(1)
@@ -295,9 +301,8 @@ def cmd_find_box(args) -> None:
         res = find_box(means, opac, c2w, args.pick)
     except SystemExit:
         # what find_box saw, for a look afterwards: opaque centres near the cameras' look-at point
-        centre = look_at_point(c2w)
-        reach = 4 * NEIGHBOURHOOD * float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
-        keep = (opac > 0) & (np.abs(np.nan_to_num(means) - centre) < reach).all(1)
+        centre, half = neighbourhood(c2w)
+        keep = (opac > 0) & (np.abs(np.nan_to_num(means) - centre) < 4 * half).all(1)
         idx = np.flatnonzero(keep)[:400_000]
         dump = Path(args.out).with_name("find_box_failure.npz")
         np.savez_compressed(dump, means=means[idx].astype(np.float32), opacity_logits=opac[idx].astype(np.float32),
