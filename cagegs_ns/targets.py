@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cagegs_ns.io.mesh import read_triangle_obj
 from cagegs_ns.types import Splats
 
 TargetKind = Literal["mesh", "points", "gaussians"]
@@ -255,20 +256,74 @@ def _load_trimesh(path: Path, fmt: str):
     return loaded
 
 
-def _sample_mesh(mesh, path: Path, num_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
+def sample_surface(
+    verts: np.ndarray, faces: np.ndarray, count: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted uniform samples of a triangle mesh's surface.
 
-    verts = np.asarray(mesh.vertices, dtype=np.float64)
-    _check_finite_and_spread(verts, f"target mesh {path}")
-    area = float(mesh.area)
-    diag = float(np.linalg.norm(verts.max(0) - verts.min(0)))
+    The draws are those of ``trimesh.sample.sample_surface(mesh, count, seed=seed)`` and the
+    arithmetic is done in the same order, so the samples are bitwise the same (without importing
+    trimesh): ``count`` uniform numbers pick faces by their area (``numpy.random.default_rng(seed)``,
+    cumulative areas searched), then two per sample give a point of the triangle, folded back
+    into it when they sum to more than 1.
+
+    Args:
+        verts: [V, 3] float64 positions.
+        faces: [F, 3] int64 vertex indices.
+        count: number of samples.
+        seed: the generator's seed.
+
+    Returns:
+        (points [count, 3] float64, face index of each sample [count] int64).
+    """
+    tri = verts[faces]
+    cum = np.cumsum(face_areas(tri))
+    rng = np.random.default_rng(seed)
+    face_index = np.searchsorted(cum, rng.random(count) * cum[-1])
+    origins = tri[:, 0]
+    edges = tri[:, 1:] - origins[:, None, :]
+    origins, edges = origins[face_index], edges[face_index]
+    lengths = rng.random((len(edges), 2, 1))
+    lengths[lengths.sum(axis=1).reshape(-1) > 1.0] -= 1.0
+    lengths = np.abs(lengths)
+    return (edges * lengths).sum(axis=1) + origins, face_index
+
+
+def _face_cross(tri: np.ndarray) -> np.ndarray:
+    edges = tri[:, 1:, :] - tri[:, :2, :]  # (b - a, c - b), as trimesh.triangles.cross
+    return np.cross(edges[:, 0], edges[:, 1])
+
+
+def face_areas(tri: np.ndarray) -> np.ndarray:
+    """Areas [F] of triangles [F, 3, 3] (float64; as ``trimesh.Trimesh.area_faces``, bitwise)."""
+    c = _face_cross(tri)
+    return np.sqrt((c**2).sum(axis=1)) / 2.0
+
+
+def face_normals(tri: np.ndarray) -> np.ndarray:
+    """Unit normals [F, 3] of triangles [F, 3, 3], zero for degenerate faces (as trimesh's)."""
+    c = _face_cross(tri)
+    norm = np.sqrt(np.dot(c * c, [1.0, 1.0, 1.0]))
+    valid = norm > 1e-13  # trimesh's tol.zero
+    out = np.zeros_like(c)
+    out[valid] = c[valid] * (norm[valid] ** -1).reshape((-1, 1))
+    return out
+
+
+def _sample_mesh(
+    verts: np.ndarray, faces: np.ndarray, path: Path, num_samples: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    verts = np.asarray(verts, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    used = verts[np.unique(faces)]
+    _check_finite_and_spread(used, f"target mesh {path}")
+    tri = verts[faces]
+    area = float(face_areas(tri).sum())
+    diag = float(np.linalg.norm(used.max(0) - used.min(0)))
     if not area > 1e-14 * diag * diag:
-        raise ValueError(
-            f"target mesh {path}: zero surface area (all {len(mesh.faces)} faces are degenerate)"
-        )
-    points, face_idx = trimesh.sample.sample_surface(mesh, num_samples, seed=seed)
-    normals = np.asarray(mesh.face_normals, dtype=np.float64)[face_idx]
-    return np.asarray(points, dtype=np.float64), normals
+        raise ValueError(f"target mesh {path}: zero surface area (all {len(faces)} faces are degenerate)")
+    points, face_idx = sample_surface(verts, faces, num_samples, seed)
+    return points, face_normals(tri)[face_idx]
 
 
 def _subsample(n: int, num_samples: int | None, seed: int) -> np.ndarray | None:
@@ -383,7 +438,7 @@ def load_target(
             the content (see :func:`detect_target`).
         target_type: ``"auto"`` or a forced kind (``"points"`` on a mesh uses its vertices).
         num_samples: samples to return. Meshes: area-weighted surface samples
-            (``trimesh.sample.sample_surface(mesh, num_samples, seed=seed)``); point clouds and
+            (:func:`sample_surface`, the draws of ``trimesh.sample.sample_surface``); point clouds and
             3DGS: a random subset without replacement (``numpy.random.default_rng(seed)``), or all
             points when there are fewer (None: all points; meshes need a count).
         up: the file's up axis (``"y"``, ``"z"``, ``"-z"``, ``"x"``, ...); converted to +y.
@@ -428,10 +483,14 @@ def load_target(
     elif wanted == "mesh":
         if num_samples is None:
             raise ValueError("num_samples must be set for a mesh target")
-        mesh = _load_trimesh(path, fmt)
-        if len(getattr(mesh, "faces", ())) == 0:
-            raise ValueError(f"target mesh {path} has no faces")
-        points, normals = _sample_mesh(mesh, path, num_samples, seed)
+        # A plain triangle OBJ is read without trimesh (its import is most of this step's time).
+        read = read_triangle_obj(path) if fmt == "obj" else None
+        if read is None:
+            mesh = _load_trimesh(path, fmt)
+            if len(getattr(mesh, "faces", ())) == 0:
+                raise ValueError(f"target mesh {path} has no faces")
+            read = (mesh.vertices, mesh.faces)
+        points, normals = _sample_mesh(*read, path, num_samples, seed)
     else:
         points, normals = _read_points(path, fmt)
         _check_finite_and_spread(points, f"target point cloud {path}")

@@ -11,7 +11,9 @@ import pytest
 import torch
 from torch import Tensor
 
+from cagegs_ns import targets
 from cagegs_ns.eval.mesh_splats import mesh_to_splats
+from cagegs_ns.io.mesh import read_triangle_obj
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.targets import (
     TargetShape,
@@ -278,6 +280,109 @@ def test_gaussian_source_reproduces_the_protocol_baseline():
 
 
 # --------------------------------------------------------------------------------------------------
+# OBJ targets without trimesh
+# --------------------------------------------------------------------------------------------------
+
+
+def _trimesh_samples(path: Path, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    mesh = trimesh.load(str(path))
+    if isinstance(mesh, trimesh.Scene):
+        mesh = mesh.to_mesh()
+    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return apply_frame(points, mesh.face_normals[face_index], None, 0.0, None)  # as load_target does
+
+
+def _obj_variants(tmp: Path) -> dict[str, Path]:
+    """The same bumpy closed mesh written as OBJ in the ways exporters write triangles."""
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    mesh.vertices *= 1.0 + 0.3 * np.sin(5.0 * mesh.vertices[:, :1])
+    v, f = mesh.vertices, mesh.faces + 1
+    vs = "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
+    out = {}
+
+    def write(name: str, text: str) -> None:
+        out[name] = tmp / f"{name}.obj"
+        out[name].write_text(text)
+
+    write("plain", vs + "".join(f"f {a} {b} {c}\n" for a, b, c in f))
+    vt = "".join(f"vt {i / len(v):.6f} 0.5\n" for i in range(len(v)))
+    vn = "".join("vn 0 0 1\n" for _ in range(len(v)))
+    write(
+        "uv_normals_groups",
+        "# exported\nmtllib none.mtl\no body\n"
+        + vs
+        + vt
+        + vn
+        + "g part\nusemtl skin\ns 1\n"
+        + "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f),
+    )
+    write("normals_only", vs + vn + "".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in f))
+    write(
+        "crlf_colours",
+        "".join(f"v {a:.9g} {b:.9g} {c:.9g} 0.5 0.5 0.5\r\n" for a, b, c in v)
+        + "".join(f"f {a} {b} {c}\r\n" for a, b, c in f),
+    )
+    return out
+
+
+def test_plain_obj_targets_sample_as_trimesh_does_without_importing_it(tmp_path):
+    """Triangle OBJ files (with uv, normals, groups, one material, CRLF, vertex colours) are read
+    with numpy; their samples and normals are bitwise trimesh's, and trimesh is never imported."""
+    import subprocess
+    import sys
+
+    variants = _obj_variants(tmp_path)
+    for name, path in variants.items():
+        assert read_triangle_obj(path) is not None, name
+        got = load_target(path, num_samples=5000, seed=3)
+        want_points, want_normals = _trimesh_samples(path, 5000, 3)
+        assert np.array_equal(got.points.numpy(), want_points), name
+        assert np.array_equal(got.normals.numpy(), want_normals), name
+    code = (
+        "import sys; from cagegs_ns.targets import load_target; "
+        f"load_target({str(variants['uv_normals_groups'])!r}, num_samples=1000); "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'trimesh'))"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_obj_files_only_trimesh_reads_the_same_way_go_to_trimesh(tmp_path):
+    """Quads, relative indices, several materials, continuations, a NaN corner: read by trimesh,
+    with the samples trimesh gives."""
+    v = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\n"
+    cases = {
+        "quads": v + "f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n",
+        "relative": v + "f -8 -5 -6\nf -4 -3 -2\nf 1 2 6\n",
+        "two_materials": v + "usemtl a\nf 1 2 3\nusemtl b\nf 5 6 7\nf 1 5 8\n",
+        "faces_before_material": v + "f 1 2 3\nusemtl b\nf 5 6 7\n",
+        "continued": v + "f 1 2 \\\n 3\nf 5 6 7\n",
+        "nan_corner": v + "v nan 0 0\nf 1 2 3\nf 5 6 7\nf 9 1 2\n",
+    }
+    for name, text in cases.items():
+        path = tmp_path / f"{name}.obj"
+        path.write_text(text)
+        assert read_triangle_obj(path) is None, name
+        got = load_target(path, num_samples=2000, seed=1)
+        want_points, want_normals = _trimesh_samples(path, 2000, 1)
+        assert np.array_equal(got.points.numpy(), want_points), name
+        assert np.array_equal(got.normals.numpy(), want_normals), name
+
+
+@pytest.mark.skipif(not (SHARED / "meshes").is_dir(), reason="shared data not available")
+def test_real_obj_meshes_sample_bitwise_as_trimesh():
+    paths = sorted((SHARED / "meshes").glob("*/*.obj"))
+    fast = [p for p in paths if read_triangle_obj(p) is not None]
+    assert len(fast) >= len(paths) // 2
+    for path in fast:
+        got = load_target(path, num_samples=20000, seed=0)
+        want_points, want_normals = _trimesh_samples(path, 20000, 0)
+        assert np.array_equal(got.points.numpy(), want_points), path.name
+        assert np.array_equal(got.normals.numpy(), want_normals), path.name
+
+
+# --------------------------------------------------------------------------------------------------
 # bad targets
 # --------------------------------------------------------------------------------------------------
 
@@ -331,6 +436,7 @@ def test_bad_target_errors_come_before_sampling(tmp_path, monkeypatch):
         raise AssertionError("sampled a degenerate mesh")
 
     monkeypatch.setattr(trimesh.sample, "sample_surface", boom)
+    monkeypatch.setattr(targets, "sample_surface", boom)
     with pytest.raises(ValueError, match="zero surface area"):
         load_target(path, num_samples=10**7)
 

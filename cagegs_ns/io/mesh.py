@@ -62,6 +62,60 @@ def write_obj(path: str | os.PathLike, verts: Tensor | np.ndarray, faces: Tensor
     return atomic_write_text(path, obj_text(verts, faces, header="written by cagegs_ns"))
 
 
+def read_triangle_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices and faces of a plain triangle OBJ file, read with numpy alone (no trimesh import).
+
+    Reads ``v`` and ``f`` lines (``f a/b/c ...``: the position index); normals, texture coordinates,
+    groups, smoothing and a single material are skipped. For everything else the file is left to
+    trimesh and None is returned: polygons other than triangles (trimesh's triangulation decides
+    their order), relative (negative) indices, several materials or faces before the material
+    (trimesh regroups those), line continuations, other statements, non-finite coordinates or
+    indices out of range. When it returns arrays, their triangles are the ones
+    ``trimesh.load(path)`` gives, in the same order.
+
+    Returns:
+        (verts [V, 3] float64 as written, faces [F, 3] int64 0-based), or None.
+    """
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
+    verts: list[str] = []
+    faces: list[str] = []
+    materials = 0
+    for line in text.splitlines():
+        if line.rstrip().endswith("\\"):
+            return None
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        key = parts[0]
+        if key == "v":
+            if len(parts) < 4:
+                return None
+            verts.extend(parts[1:4])
+        elif key == "f":
+            if len(parts) != 4:
+                return None
+            faces.extend(p.split("/", 1)[0] for p in parts[1:])
+        elif key == "usemtl":
+            materials += 1
+            if materials > 1 or faces:
+                return None
+        elif key not in ("vn", "vt", "o", "g", "s", "mtllib"):
+            return None
+    if not verts or not faces:
+        return None
+    try:
+        v = np.array(verts, dtype=np.float64).reshape(-1, 3)
+        f = np.array(faces, dtype=np.int64).reshape(-1, 3) - 1
+    except ValueError:
+        return None
+    if f.min() < 0 or f.max() >= len(v) or not np.isfinite(v[np.unique(f)]).all():
+        return None
+    return v, f
+
+
 def read_cage(path: str | os.PathLike, merge_vertices: bool = False) -> Cage:
     """Read a triangle cage from any format trimesh reads (.obj .off .ply .stl .glb ...).
 
