@@ -564,14 +564,15 @@ SYNCING_OPS = ("lift_fresh", "_local_scalar_dense", "nonzero", "eigh", "solve", 
 def test_training_steps_are_cuda_graph_safe(monkeypatch):
     """A captured training step may not create tensors from host data (capture refuses the
     copy) nor read values back (a sync). Every aten op of the network steps (frozen and not) and
-    of the refinement steps is recorded on the CPU, with the CUDA formulation of the losses;
-    the optimiser's own CPU path is exempt (on CUDA it runs capturable)."""
+    of the refinement steps is recorded on the CPU, with the CUDA formulation of the losses and
+    of the neighbour search; the optimiser's own CPU path is exempt (on CUDA it runs capturable)."""
     import inspect
     import traceback
 
     from torch.utils._python_dispatch import TorchDispatchMode
 
     import cagegs_ns.cage.learn as learn_mod
+    import cagegs_ns.ops.chamfer as chamfer_mod
 
     class Recorder(TorchDispatchMode):
         def __init__(self) -> None:
@@ -611,6 +612,7 @@ def test_training_steps_are_cuda_graph_safe(monkeypatch):
 
     monkeypatch.setattr(learn_mod._Stepper, "__call__", recorded)
     monkeypatch.setattr(L, "_sync_free", lambda t: True)
+    monkeypatch.setattr(chamfer_mod, "KD_TREE_MIN_PAIRS", float("inf"))  # the k-d tree is CPU only
     cfg = CageLearnConfig(
         num_steps=4, refine_steps=2, warmup_fraction=0.5, batch_size=256, encoder_points=256
     )

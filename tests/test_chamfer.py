@@ -56,6 +56,37 @@ def test_nearest_neighbors_k_matches_sorted_naive(device):
     assert torch.equal(idx.cpu(), ref_i[:, :5])
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("k", [1, 16])
+def test_cpu_kd_tree_search_matches_the_exhaustive_search(monkeypatch, dtype, k):
+    """The CPU's k-d tree (from KD_TREE_MIN_PAIRS pairs on) finds the same neighbours as the
+    exhaustive search, and non-finite points fall back to the exhaustive search."""
+    import cagegs_ns.ops.chamfer as chamfer_mod
+
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(700, 3, generator=g, dtype=torch.float64).to(dtype)
+    r = (torch.rand(900, 3, generator=g, dtype=torch.float64) * 2 - 1).to(dtype)
+    assert q.shape[0] * r.shape[0] >= chamfer_mod.KD_TREE_MIN_PAIRS
+    full = ((q.double()[:, None] - r.double()[None]) ** 2).sum(-1)
+    ref_d, ref_i = torch.sort(full, dim=1)
+    kd = chamfer_mod.knn_indices(q, r, k)
+    assert kd.dtype == torch.int64 and kd.shape == (700, k)
+    assert torch.equal(kd, ref_i[:, :k])
+    d, idx = nearest_neighbors(q, r, k)
+    assert torch.equal(idx, kd) and d.dtype == dtype
+    monkeypatch.setattr(chamfer_mod, "KD_TREE_MIN_PAIRS", float("inf"))
+    exhaustive = chamfer_mod.knn_indices(q, r, k)
+    # the exhaustive search ranks |r|^2 - 2 q.r in the input dtype: in float32 a near tie may
+    # swap two neighbours of almost the same distance
+    same = (exhaustive == kd).all(1).float().mean()
+    assert same == 1.0 if dtype == torch.float64 else same > 0.99
+    monkeypatch.undo()
+    q_nan = q.clone()
+    q_nan[5, 1] = float("nan")
+    assert chamfer_mod._kd_tree_knn(q_nan, r, k) is None
+    assert chamfer_mod.knn_indices(q_nan, r, k).shape == (700, k)
+
+
 def test_nearest_neighbors_bad_arguments_raise():
     with pytest.raises(ValueError, match=r"query must have shape \[P, 3\]"):
         nearest_neighbors(torch.zeros(4, 2), torch.zeros(4, 3))

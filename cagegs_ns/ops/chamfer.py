@@ -5,8 +5,8 @@ Conventions:
     ``nndistance``): ``mean_i min_j |a_i - b_j|^2 + mean_j min_i |b_j - a_i|^2``, both directions
     summed, no square root.
 
-Nearest neighbours are searched in chunks (bounded memory for tens of thousands of points) without
-gradient; the distances of the chosen pairs are then recomputed from the coordinates, so the
+Nearest neighbours are searched without gradient (on the CPU by a k-d tree, elsewhere exhaustively
+in chunks of bounded memory); the distances of the chosen pairs are then recomputed from the coordinates, so the
 result is differentiable with respect to both point sets and exact in the input dtype.
 """
 
@@ -52,8 +52,22 @@ def nearest_neighbors(
     return sqdist, idx
 
 
+KD_TREE_MIN_PAIRS = 1 << 16
+"""On the CPU, k-d tree search (scipy) from this many query × reference pairs on; below it, and
+on other devices, the blocked exhaustive search."""
+
+
 def knn_indices(query: Tensor, ref: Tensor, k: int = 1, chunk_elements: int | None = None) -> Tensor:
-    """Indices [P, k] of the k nearest reference points of each query point (no gradient)."""
+    """Indices [P, k] of the k nearest reference points of each query point (no gradient).
+
+    On the CPU (from ``KD_TREE_MIN_PAIRS`` pairs on, finite points) a k-d tree answers exactly, in
+    float64, on the intra-op threads torch uses; elsewhere the distances are compared in blocks of
+    ``chunk_elements`` (CUDA: graph-capturable, no host sync).
+    """
+    if query.device.type == "cpu" and query.shape[0] * ref.shape[0] >= KD_TREE_MIN_PAIRS:
+        idx = _kd_tree_knn(query, ref, k)
+        if idx is not None:
+            return idx
     budget = chunk_elements or DEFAULT_CHUNK_ELEMENTS
     step = max(1, budget // max(1, ref.shape[0]))
     out = []
@@ -66,6 +80,24 @@ def knn_indices(query: Tensor, ref: Tensor, k: int = 1, chunk_elements: int | No
             d = r_sq[None, :] - 2.0 * (q @ r.T)
             out.append(torch.topk(d, k, dim=1, largest=False, sorted=True).indices)
     return torch.cat(out) if out else query.new_zeros(0, k, dtype=torch.long)
+
+
+def _kd_tree_knn(query: Tensor, ref: Tensor, k: int) -> Tensor | None:
+    """k nearest neighbours by scipy's k-d tree, or None (no scipy, non-finite points)."""
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        return None
+    import numpy as np
+
+    q = query.detach().to(torch.float64).numpy()
+    r = ref.detach().to(torch.float64).numpy()
+    if not (np.isfinite(q).all() and np.isfinite(r).all()):
+        return None
+    # Threads pay off from tens of thousands of neighbours on; below, starting them costs more.
+    workers = 1 if q.shape[0] * k < 32768 else max(1, torch.get_num_threads())
+    _, idx = cKDTree(r).query(q, k=k, workers=workers)
+    return torch.from_numpy(np.asarray(idx, dtype=np.int64).reshape(q.shape[0], k))
 
 
 def chamfer_distance(
