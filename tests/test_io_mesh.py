@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +40,45 @@ def test_obj_round_trip_is_exact_and_keeps_order(tmp_path):
     assert back.verts.dtype == torch.float64 and back.faces.dtype == torch.int64
     assert torch.equal(back.verts, verts)  # 17 significant digits: exact float64
     assert torch.equal(back.faces, faces)
+
+
+def test_plain_obj_cages_read_as_trimesh_keeps_them_without_importing_it(tmp_path):
+    """Our OBJ cages (and hand-written ones: an unused vertex, groups, one material) read exactly
+    as trimesh's order-keeping load reads them, without importing trimesh; OBJ files with texture
+    coordinates or normals still go through trimesh."""
+    import subprocess
+    import sys
+
+    import trimesh
+
+    from cagegs_ns.io.mesh import read_triangle_obj
+
+    cage = _icosphere(2)
+    write_obj(tmp_path / "ours.obj", cage.verts * 1.3 + 0.1, cage.faces)
+    v = "v 0 0 0\nv 1 0 0\nv 9 9 9\nv 0 1 0\nv 0 0 1\n"
+    (tmp_path / "hand.obj").write_text(
+        "mtllib x.mtl\no cage\n" + v + "g a\nusemtl m\ns off\nf 1 2 4\nf 1 4 5\nf 1 5 2\nf 2 5 4\n"
+    )
+    (tmp_path / "uv.obj").write_text(
+        v + "vt 0 0\nf 1/1 2/1 4/1\nf 1/1 4/1 5/1\nf 1/1 5/1 2/1\nf 2/1 5/1 4/1\n"
+    )
+    for name in ("ours", "hand"):
+        path = tmp_path / f"{name}.obj"
+        assert read_triangle_obj(path, positions_only=True) is not None
+        mesh = trimesh.load(str(path), process=False, force="mesh", maintain_order=True)
+        got = read_cage(path)
+        assert torch.equal(got.verts, torch.from_numpy(np.asarray(mesh.vertices, dtype=np.float64))), name
+        assert torch.equal(got.faces, torch.from_numpy(np.asarray(mesh.faces, dtype=np.int64))), name
+    assert read_triangle_obj(tmp_path / "uv.obj", positions_only=True) is None
+    assert read_triangle_obj(tmp_path / "uv.obj") is not None
+    assert read_cage(tmp_path / "uv.obj").faces.shape == (4, 3)
+    code = (
+        "import sys; from cagegs_ns.io.mesh import read_cage; "
+        f"read_cage({str(tmp_path / 'ours.obj')!r}); print('trimesh' in sys.modules)"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 @pytest.mark.parametrize("ext", ["off", "ply", "stl", "glb"])

@@ -62,7 +62,9 @@ def write_obj(path: str | os.PathLike, verts: Tensor | np.ndarray, faces: Tensor
     return atomic_write_text(path, obj_text(verts, faces, header="written by cagegs_ns"))
 
 
-def read_triangle_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray] | None:
+def read_triangle_obj(
+    path: str | os.PathLike, positions_only: bool = False
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Vertices and faces of a plain triangle OBJ file, read with numpy alone (no trimesh import).
 
     Reads ``v`` and ``f`` lines (``f a/b/c ...``: the position index); normals, texture coordinates,
@@ -72,6 +74,12 @@ def read_triangle_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray] 
     (trimesh regroups those), line continuations, other statements, non-finite coordinates or
     indices out of range. When it returns arrays, their triangles are the ones
     ``trimesh.load(path)`` gives, in the same order.
+
+    Args:
+        path: the OBJ file.
+        positions_only: also leave files with texture coordinates or normals to trimesh (which
+            may then split vertices), so that the vertices returned are the file's, in its order,
+            as ``trimesh.load(path, process=False, maintain_order=True)`` keeps them.
 
     Returns:
         (verts [V, 3] float64 as written, faces [F, 3] int64 0-based), or None.
@@ -102,7 +110,10 @@ def read_triangle_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray] 
             materials += 1
             if materials > 1 or faces:
                 return None
-        elif key not in ("vn", "vt", "o", "g", "s", "mtllib"):
+        elif key in ("vn", "vt"):
+            if positions_only:
+                return None
+        elif key not in ("o", "g", "s", "mtllib"):
             return None
     if not verts or not faces:
         return None
@@ -121,7 +132,8 @@ def read_cage(path: str | os.PathLike, merge_vertices: bool = False) -> Cage:
 
     Loaded with `process=False` (and `maintain_order=True` for OBJ), so vertices keep the file's order
     and are not merged: a source cage and its edited copy keep their correspondence. Polygons are
-    triangulated by trimesh; multi-mesh scenes are concatenated.
+    triangulated by trimesh; multi-mesh scenes are concatenated. A plain triangle OBJ (as
+    :func:`write_obj` writes) is read without importing trimesh (:func:`read_triangle_obj`).
 
     Args:
         path: mesh file.
@@ -134,11 +146,15 @@ def read_cage(path: str | os.PathLike, merge_vertices: bool = False) -> Cage:
     Raises:
         ValueError: if the file holds no triangles.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"cage file {path} does not exist")
+    if path.suffix.lower() == ".obj" and not merge_vertices:
+        read = read_triangle_obj(path, positions_only=True)
+        if read is not None:
+            return Cage(torch.from_numpy(read[0]), torch.from_numpy(read[1]))
+    import trimesh
+
     kwargs = {"maintain_order": True} if path.suffix.lower() == ".obj" and not merge_vertices else {}
     try:
         mesh = trimesh.load(str(path), process=merge_vertices, force="mesh", **kwargs)
