@@ -257,7 +257,7 @@ def _load_trimesh(path: Path, fmt: str):
 
 
 def sample_surface(
-    verts: np.ndarray, faces: np.ndarray, count: int, seed: int
+    verts: np.ndarray, faces: np.ndarray, count: int, seed: int, areas: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted uniform samples of a triangle mesh's surface.
 
@@ -272,12 +272,13 @@ def sample_surface(
         faces: [F, 3] int64 vertex indices.
         count: number of samples.
         seed: the generator's seed.
+        areas: the faces' areas [F] when already computed (:func:`face_areas`).
 
     Returns:
         (points [count, 3] float64, face index of each sample [count] int64).
     """
     tri = verts[faces]
-    cum = np.cumsum(face_areas(tri))
+    cum = np.cumsum(face_areas(tri) if areas is None else areas)
     rng = np.random.default_rng(seed)
     face_index = np.searchsorted(cum, rng.random(count) * cum[-1])
     origins = tri[:, 0]
@@ -294,15 +295,17 @@ def _face_cross(tri: np.ndarray) -> np.ndarray:
     return np.cross(edges[:, 0], edges[:, 1])
 
 
-def face_areas(tri: np.ndarray) -> np.ndarray:
-    """Areas [F] of triangles [F, 3, 3] (float64; as ``trimesh.Trimesh.area_faces``, bitwise)."""
-    c = _face_cross(tri)
+def face_areas(tri: np.ndarray, cross: np.ndarray | None = None) -> np.ndarray:
+    """Areas [F] of triangles [F, 3, 3] (float64; as ``trimesh.Trimesh.area_faces``, bitwise).
+    ``cross``: their edge cross products when already computed."""
+    c = _face_cross(tri) if cross is None else cross
     return np.sqrt((c**2).sum(axis=1)) / 2.0
 
 
-def face_normals(tri: np.ndarray) -> np.ndarray:
-    """Unit normals [F, 3] of triangles [F, 3, 3], zero for degenerate faces (as trimesh's)."""
-    c = _face_cross(tri)
+def face_normals(tri: np.ndarray, cross: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals [F, 3] of triangles [F, 3, 3], zero for degenerate faces (as trimesh's).
+    ``cross``: their edge cross products when already computed."""
+    c = _face_cross(tri) if cross is None else cross
     norm = np.sqrt(np.dot(c * c, [1.0, 1.0, 1.0]))
     valid = norm > 1e-13  # trimesh's tol.zero
     out = np.zeros_like(c)
@@ -318,12 +321,13 @@ def _sample_mesh(
     used = verts[np.unique(faces)]
     _check_finite_and_spread(used, f"target mesh {path}")
     tri = verts[faces]
-    area = float(face_areas(tri).sum())
+    cross = _face_cross(tri)  # once, for the areas and the normals
+    areas = face_areas(tri, cross)
     diag = float(np.linalg.norm(used.max(0) - used.min(0)))
-    if not area > 1e-14 * diag * diag:
+    if not float(areas.sum()) > 1e-14 * diag * diag:
         raise ValueError(f"target mesh {path}: zero surface area (all {len(faces)} faces are degenerate)")
-    points, face_idx = sample_surface(verts, faces, num_samples, seed)
-    return points, face_normals(tri)[face_idx]
+    points, face_idx = sample_surface(verts, faces, num_samples, seed, areas=areas)
+    return points, face_normals(tri, cross)[face_idx]
 
 
 def _subsample(n: int, num_samples: int | None, seed: int) -> np.ndarray | None:

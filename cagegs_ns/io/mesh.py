@@ -149,13 +149,14 @@ def read_cage(path: str | os.PathLike, merge_vertices: bool = False) -> Cage:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"cage file {path} does not exist")
-    if path.suffix.lower() == ".obj" and not merge_vertices:
+    keep_obj_order = path.suffix.lower() == ".obj" and not merge_vertices
+    if keep_obj_order:
         read = read_triangle_obj(path, positions_only=True)
         if read is not None:
             return Cage(torch.from_numpy(read[0]), torch.from_numpy(read[1]))
     import trimesh
 
-    kwargs = {"maintain_order": True} if path.suffix.lower() == ".obj" and not merge_vertices else {}
+    kwargs = {"maintain_order": True} if keep_obj_order else {}
     try:
         mesh = trimesh.load(str(path), process=merge_vertices, force="mesh", **kwargs)
     except Exception as e:

@@ -6,8 +6,9 @@ Conventions:
     summed, no square root.
 
 Nearest neighbours are searched without gradient (on the CPU by a k-d tree, elsewhere exhaustively
-in chunks of bounded memory); the distances of the chosen pairs are then recomputed from the coordinates, so the
-result is differentiable with respect to both point sets and exact in the input dtype.
+in chunks of bounded memory); the distances of the chosen pairs are then recomputed from the
+coordinates, so the result is differentiable with respect to both point sets and exact in the
+input dtype.
 """
 
 from __future__ import annotations
@@ -61,8 +62,9 @@ def knn_indices(query: Tensor, ref: Tensor, k: int = 1, chunk_elements: int | No
     """Indices [P, k] of the k nearest reference points of each query point (no gradient).
 
     On the CPU (from ``KD_TREE_MIN_PAIRS`` pairs on, finite points) a k-d tree answers exactly, in
-    float64, on the intra-op threads torch uses; elsewhere the distances are compared in blocks of
-    ``chunk_elements`` (CUDA: graph-capturable, no host sync).
+    float64 (on torch's intra-op thread count from 32,768 neighbours on, else one thread);
+    elsewhere the distances are compared in blocks of ``chunk_elements`` (CUDA: graph-capturable,
+    no host sync).
     """
     if query.device.type == "cpu" and query.shape[0] * ref.shape[0] >= KD_TREE_MIN_PAIRS:
         idx = _kd_tree_knn(query, ref, k)
