@@ -43,6 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 _TIMINGS = re.compile(r"timings (.*) \(total ([0-9.]+)s\)")
+_CHAMFER = re.compile(r"Chamfer \(normalised frame\) (\S+) → (\S+)")
 
 
 def command_prefix() -> list[str]:
@@ -113,6 +114,13 @@ def parse_timings(stdout: str) -> tuple[dict[str, float], float | None]:
                 stages[name] = float(value.rstrip("s"))
             return stages, float(match.group(2))
     return {}, None
+
+
+def parse_chamfer(stdout: str) -> tuple[float | None, float | None]:
+    """Chamfer before and after of the command's ``cage learned`` line (what was timed must have
+    learned something: a NaN here is a failed run, whatever its wall clock)."""
+    match = _CHAMFER.search(stdout)
+    return (float(match.group(1)), float(match.group(2))) if match else (None, None)
 
 
 def slowest_imports(stderr: str, top: int = 15) -> list[dict]:
@@ -215,6 +223,7 @@ def run_case(cmd: list[str], env: dict, base: dict, timeout: float, importtime: 
         "stages_total_s": stage_total,
         "write_s": sum(v for k, v in stages.items() if k.startswith("write")),
     }
+    row["chamfer_before"], row["chamfer_after"] = parse_chamfer(res.stdout + res.stderr)
     row["other_s"] = wall - row["interpreter_s"] - row["imports_s"] - (stage_total or 0.0)
     if importtime:
         _clear(runs_dir, out_ply)
@@ -287,7 +296,8 @@ def main() -> None:
             print(
                 f"{case:6s} N={n:>9,} wall {row['wall_s']:7.2f}s = interpreter {row['interpreter_s']:.2f} + "
                 f"imports {row['imports_s']:.2f} + stages {row['stages_total_s'] or 0:.2f} "
-                f"[{stages}] + other {row['other_s']:.2f}  load {row['load_average_before']}",
+                f"[{stages}] + other {row['other_s']:.2f}  load {row['load_average_before']}  "
+                f"Chamfer {row['chamfer_before']} -> {row['chamfer_after']}",
                 flush=True,
             )
             for imp in row.get("slowest_imports", [])[:8]:

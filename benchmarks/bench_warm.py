@@ -84,6 +84,7 @@ def main() -> None:
                 "num_gaussians": outcome.report.get("num_gaussians"),
                 "threads": outcome.report.get("runtime", {}).get("threads", outcome.report.get("threads")),
                 "load_average_before": load,
+                "chamfer_after": outcome.report.get("learning", {}).get("chamfer_after"),
             }
         )
         print(

@@ -67,7 +67,9 @@ print("dynamo" if "torch._dynamo" in sys.modules else "no dynamo")
 
 
 def _graph_adam_run(device: str, monkeypatch=None):
-    """25 steps of ours and torch's capturable single-tensor Adam on the same gradients."""
+    """25 steps of ours and of torch's capturable multi-tensor Adam (what ``torch.optim.Adam``
+    runs on CUDA) on the same gradients, some of whose entries are exactly 0, with one group's
+    learning rate 0 for the first ten steps (as the warm-up freezes the encoder)."""
     if monkeypatch is not None:  # torch checks that capturable parameters sit on a CUDA-like device
         import torch.optim.adam as adam_mod
 
@@ -78,12 +80,14 @@ def _graph_adam_run(device: str, monkeypatch=None):
     )
     groups = lambda ps: [{"params": ps[:2], "lr": 1e-3, "name": "a"}, {"params": ps[2:], "lr": 0.0}]  # noqa: E731
     ours = learn._GraphAdam(groups(ours_p), torch.device(device))
-    ref = torch.optim.Adam(groups(ref_p), capturable=True, foreach=False)
+    ref = torch.optim.Adam(groups(ref_p), capturable=True, foreach=True)
     for g in ref.param_groups:
         g["lr"] = torch.tensor(float(g["lr"]), device=device)
     gen = torch.Generator().manual_seed(1)
+    frozen_before = [p.detach().clone() for p in ours_p[2:]]
     for step in range(25):
-        grads = [torch.randn(p.shape, generator=gen, dtype=p.dtype).to(device) for p in ours_p]
+        grads = [torch.randn(p.shape, generator=gen, dtype=p.dtype) for p in ours_p]
+        grads = [(g * (g.abs() > 0.5)).to(device) for g in grads]  # exact zeros, as a dead ReLU's
         for opt, params in ((ours, ours_p), (ref, ref_p)):
             opt.zero_grad(set_to_none=True)
             for p, g in zip(params, grads, strict=True):
@@ -92,12 +96,17 @@ def _graph_adam_run(device: str, monkeypatch=None):
                 opt.param_groups[0]["lr"].fill_(1e-4)
                 opt.param_groups[1]["lr"].fill_(5e-3)
             opt.step()
+        if step == 9:  # learning rate 0: unchanged (not NaN where the gradients were 0)
+            for p, before in zip(ours_p[2:], frozen_before, strict=True):
+                assert torch.equal(p.detach(), before), f"step {step}"
         for a, b in zip(ours_p, ref_p, strict=True):
-            torch.testing.assert_close(a, b, atol=0, rtol=1e-6 if device == "cuda" else 0, msg=f"step {step}")
+            assert torch.isfinite(a).all(), f"step {step}"
+            torch.testing.assert_close(a, b, atol=0, rtol=0, msg=f"step {step}")
 
 
 def test_graph_adam_matches_torch_capturable_adam_bit_for_bit_on_cpu(monkeypatch):
-    """The CUDA-graph optimiser's update, op for op torch's capturable Adam (checked on the CPU)."""
+    """The CUDA-graph optimiser's update, op for op torch's capturable multi-tensor Adam (checked on
+    the CPU)."""
     _graph_adam_run("cpu", monkeypatch)
 
 

@@ -488,11 +488,16 @@ class _CpuAdam:
 
 
 class _GraphAdam(_CpuAdam):
-    """``torch.optim.Adam(capturable=True)`` for a CUDA-graphed step: its single-tensor capturable
-    update (step counter, learning rate and bias corrections stay on the device, nothing is read
-    back), state allocated when the optimiser is built, without ``torch.optim`` and so without the
-    ``torch._dynamo`` import it costs (seconds on a cold start). Each group's ``lr`` is a device tensor,
-    set in place by the schedule."""
+    """``torch.optim.Adam(capturable=True)`` for a CUDA-graphed step, as torch runs it on CUDA: its
+    multi-tensor (``foreach``) capturable update, op for op (step counter, learning rate and bias
+    corrections stay on the device, nothing is read back), state allocated when the optimiser is
+    built, without ``torch.optim`` and so without the ``torch._dynamo`` import it costs (seconds on
+    a cold start). Each group's ``lr`` is a device tensor, set in place by the schedule.
+
+    The multi-tensor order matters: it adds ``eps`` before dividing by the step size, so a group
+    whose learning rate is 0 (the encoder and source cage while the warm-up freezes them) leaves
+    its parameters as they are. The single-tensor capturable update divides ``sqrt(v)`` by the step
+    size first, which is 0 / 0 = NaN wherever a gradient has been exactly 0 (a dead ReLU's weights)."""
 
     def __init__(self, groups: list[dict], device: torch.device, **kwargs) -> None:
         super().__init__(groups, **kwargs)
@@ -504,25 +509,32 @@ class _GraphAdam(_CpuAdam):
     @torch.no_grad()
     def step(self) -> None:
         beta1, beta2 = self.betas
-        for lr, p in self._with_grads():
-            state = self.state[p]
-            grad, exp_avg, exp_avg_sq, step_t = (
-                p.grad,
-                state["exp_avg"],
-                state["exp_avg_sq"],
-                state["step"],
-            )
-            step_t += 1
-            exp_avg.lerp_(grad, 1 - beta1)
-            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-            bias_correction1 = 1 - torch.pow(beta1, step_t)
-            bias_correction2 = 1 - torch.pow(beta2, step_t)
-            step_size_neg = (lr / bias_correction1).neg()
-            bias_correction2_sqrt = bias_correction2.sqrt()
-            denom = (exp_avg_sq.sqrt() / (bias_correction2_sqrt * step_size_neg)).add_(
-                self.eps / step_size_neg
-            )
-            p.addcdiv_(exp_avg, denom)
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            states = [self.state[p] for p in params]
+            grads = [p.grad for p in params]
+            exp_avgs = [s["exp_avg"] for s in states]
+            exp_avg_sqs = [s["exp_avg_sq"] for s in states]
+            steps = [s["step"] for s in states]
+            torch._foreach_add_(steps, 1)
+            torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+            torch._foreach_mul_(exp_avg_sqs, beta2)
+            torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
+            bias_correction1 = torch._foreach_pow(beta1, steps)
+            bias_correction2 = torch._foreach_pow(beta2, steps)
+            torch._foreach_sub_(bias_correction1, 1)
+            torch._foreach_sub_(bias_correction2, 1)
+            torch._foreach_neg_(bias_correction2)
+            torch._foreach_div_(bias_correction1, group["lr"])
+            torch._foreach_reciprocal_(bias_correction1)  # -lr / (1 - beta1^t)
+            torch._foreach_sqrt_(bias_correction2)
+            denom = torch._foreach_sqrt(exp_avg_sqs)
+            torch._foreach_div_(denom, bias_correction2)
+            torch._foreach_add_(denom, self.eps)
+            torch._foreach_div_(denom, bias_correction1)
+            torch._foreach_addcdiv_(params, exp_avgs, denom)
 
 
 def _adam_state(p: Tensor, device: torch.device) -> dict[str, Tensor]:
