@@ -216,6 +216,38 @@ def test_find_box_skips_a_dense_floater_over_the_support():
     box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
     assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
     assert not box.within(torch.from_numpy(floater).float()).any()
-    assert len(res["clusters"]) == 1  # the floater was not counted as an object
+    assert res["clusters"]  # the floater was not counted as an object (at any cut)
+    assert all(np.linalg.norm(np.subtract(c["centre"], [-0.15, 0.2, 0.3])) > 0.15 for c in res["clusters"])
     assert not mod._stands(np.array([0.26, 0.3, 0.34]), floor_cut=0.02)
     assert mod._stands(np.array([0.021, 0.1, 0.16]), floor_cut=0.02)
+
+
+def test_find_box_when_the_cameras_aim_under_the_support_and_the_objects_touch():
+    """As on the real phone capture: the cameras' axes meet under the mattress's surface (a cube
+    round that point holds only the mattress's top and clips the fruit), and the banana curls round
+    the apple, touching it up to its own height. The cube is raised onto the support, and the apple
+    comes apart from the banana above the banana's top: its box is the apple's."""
+    mod = _script()
+    rng = np.random.default_rng(4)
+    floor = np.c_[rng.uniform(-1.5, 1.5, (200_000, 2)), rng.normal(0, 0.01, 200_000)]
+    under = np.c_[rng.uniform(-1.5, 1.5, (30_000, 2)), rng.uniform(-0.6, -0.05, 30_000)]  # floaters
+    d = rng.normal(size=(6000, 3))
+    apple = np.array([0.0, 0.0, 0.1]) + 0.1 * d / np.linalg.norm(d, axis=1)[:, None]
+    apple = apple[apple[:, 2] > 0.0]
+    a = rng.uniform(0.0, 1.2 * math.pi, 6000)
+    tube = rng.normal(size=(6000, 3))
+    tube = 0.045 * tube / np.linalg.norm(tube, axis=1)[:, None]
+    banana = np.c_[0.15 * np.cos(a), 0.15 * np.sin(a), np.full(6000, 0.045)] + tube
+    banana = banana[banana[:, 2] > 0.0]
+    means = np.concatenate([floor, under, apple, banana])
+    c2w = _orbit(np.array([0.0, 0.0, -0.1]), 0.75, 0.6)
+    assert mod.look_at_point(c2w)[2] == pytest.approx(-0.1)
+    centre = mod.over_support(means, mod.look_at_point(c2w), mod.neighbourhood(c2w)[1], c2w)
+    assert centre[2] > 0.0  # the cube now stands on the support
+    res = mod.find_box(means, np.full(len(means), 3.0), c2w, pick="round")
+    assert abs(res["support_plane"]["offset"]) < 0.02 and res["support_plane"]["normal"][2] > 0.99
+    box = OrientedBox.from_flags(res["center"], res["rotation"], res["scale"])
+    assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
+    assert max(res["scale"][:2]) < 0.3  # 1.4 x the apple's 0.2 (with the banana: over 0.5)
+    assert 0.18 < res["object_height"] < 0.22
+    assert res["picked"]["cut"] > 0.09  # above the banana's top (0.09): the apple alone

@@ -14,15 +14,19 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
    ``dataparser_transforms.json`` (c2w' = transform @ c2w, translation x scale); the point closest
    to all their optical axes (least squares) is where the capture looks;
 2. opaque Gaussians (sigmoid(opacity) > 0.5) in the axis-aligned cube of half-side 0.3 x the median
-   camera distance around it are the neighbourhood; its support plane is found like
+   camera distance are the neighbourhood; the cube stands on the support under the look-at point
+   (the densest thin layer of the column over it, in the cube's lower quarter: cameras circling
+   objects often aim under the support's surface); its support plane is found like
    ``ns-cage-deform`` does (RANSAC on a dense layer, normal within 30° of +z, nerfstudio's up), with
    inlier distances from 0.5 % to 4 % of the neighbourhood's height tried in turn (a soft support
    such as a mattress is a thick layer); when none of them finds one (a support whose edge runs
-   through the cube), the densest thin layer within 30° of level below the look-at point;
+   through the cube), the densest thin layer within 30° of level below the cube's centre;
 3. the Gaussians above the support layer are grouped into connected clusters (k-NN spacing graph);
    clusters of at least 300 Gaussians that stand on the support (their lowest points reach down to
    it; a floater hovers) are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
+   for ``round`` the clusters are also found above higher cuts, where objects that touch lower down
+   (the banana curled round the apple) come apart;
 4. the box: z along the plane normal, x along the cluster's main horizontal axis, 1.4 x the cluster's
    horizontal extent, from 0.25 x its height under the support plane to 0.25 x its height above its
    top; written as ``--obb-center/--obb-rotation/--obb-scale`` values (rotation as roll-pitch-yaw).
@@ -43,6 +47,13 @@ from cagegs_ns.select import AxisBox, OrientedBox, SupportPlane, fit_support_pla
 NEIGHBOURHOOD = 0.3
 """Half the side of the cube around the look-at point searched for the support and the objects, as
 a fraction of the median camera distance."""
+
+CUT_LEVELS = (0.1, 0.3, 0.5, 0.7)
+"""Cuts above the support (fractions of the objects' 95th-percentile height) over which the clusters
+are found: the lowest for every pick, all of them for ``round`` (touching objects come apart higher
+up; the roundest cluster of any cut wins, the lowest cut on a tie)."""
+
+CLUSTER_FIELDS = ("id", "count", "cut", "elongation", "centre", "distance")
 
 SUPPORT_THRESHOLDS = (0.005, 0.01, 0.02, 0.04)
 """RANSAC inlier distances tried in turn for the support plane (fractions of the neighbourhood's
@@ -121,6 +132,7 @@ def densest_layer(
     max_tilt_deg: float = 30.0,
     bin_fraction: float = 0.01,
     min_fraction: float = 0.05,
+    below_centre: bool = True,
 ) -> SupportPlane | None:
     """The support as the densest thin layer of the neighbourhood, or None.
 
@@ -129,19 +141,23 @@ def densest_layer(
     the most points win, and the plane is refitted by least squares on the points within two bins of
     it. Unlike the RANSAC fit it does not ask the support to reach across the neighbourhood, so a
     support that ends inside it (the edge of a mattress, of a table) is still found; it asks that the
-    layer hold at least ``min_fraction`` of the points and lie below the look-at point.
+    layer hold at least ``min_fraction`` of the points and (``below_centre``) lie below ``centre``.
+    Heights are binned within two half-sides of ``centre``; points further along a direction are
+    not counted for it.
     """
     rel = pts - centre
     width = bin_fraction * 2 * half
     best = (0, None, 0.0)
     for d in _cap_directions(max_tilt_deg, 600):
-        h = rel @ d
-        counts = np.bincount(np.floor((h + half * 2) / width).astype(np.int64).clip(0))
+        bins = np.floor((rel @ d + half * 2) / width).astype(np.int64)
+        counts = np.bincount(bins[(bins >= 0) & (bins * width < 4 * half)])
+        if counts.size == 0:
+            continue
         i = int(counts.argmax())
         if counts[i] > best[0]:
             best = (int(counts[i]), d, (i + 0.5) * width - half * 2)
     count, d, level = best
-    if d is None or count < min_fraction * len(pts) or level > 0:
+    if d is None or count < min_fraction * len(pts) or (below_centre and level > 0):
         return None
     near = np.abs(rel @ d - level) < 2 * width
     layer = pts[near]
@@ -163,12 +179,32 @@ def _stands(heights: np.ndarray, floor_cut: float, reach: float = 0.2) -> bool:
     return low <= floor_cut + reach * max(top - floor_cut, 0.0)
 
 
+def over_support(pts: np.ndarray, look_at: np.ndarray, half: float, c2w: np.ndarray) -> np.ndarray:
+    """The centre of the searched cube: half a half-side above the support under the look-at point,
+    so the support lies in the cube's lower quarter and the objects on it fit above. The support is
+    the densest thin layer (:func:`densest_layer`) of the column over the look-at point's square,
+    from two half-sides below it to the lowest camera; the look-at point itself when none is found.
+    (Cameras circling objects often aim below the support's surface, and a cube around that point
+    holds only the support's top and clips the objects.)"""
+    rel = pts - look_at
+    lowest_camera = float(c2w[:, 2, 3].min()) - look_at[2]
+    column = (np.abs(rel[:, :2]) < half).all(1) & (rel[:, 2] > -2 * half) & (rel[:, 2] < lowest_camera)
+    plane = densest_layer(pts[column], look_at, half, below_centre=False)
+    if plane is None:
+        return look_at
+    n = plane.normal.numpy()
+    foot = look_at - (float(look_at @ n) - plane.offset) * n
+    return foot + 0.5 * half * n
+
+
 def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: str = "round") -> dict:
     """The box of one object on the capture's support (see the module docstring)."""
     centre, half = neighbourhood(c2w)
     opaque = 1.0 / (1.0 + np.exp(-opac_logit)) > 0.5
     finite = np.isfinite(means).all(1)
-    near = opaque & finite & (np.abs(np.where(finite[:, None], means, 0.0) - centre) < half).all(1)
+    safe = np.where(finite[:, None], means, 0.0)
+    centre = over_support(safe[opaque & finite], centre, half, c2w)
+    near = opaque & finite & (np.abs(safe - centre) < half).all(1)
     pts = means[near]
     if len(pts) < 500:
         raise SystemExit(f"only {len(pts)} opaque Gaussians within {half:.3g} of the look-at point")
@@ -194,40 +230,50 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     h = pts @ n - plane.offset
     band = (h > 2 * plane.tolerance) & (h < half)
     # Leave out the lowest tenth of the objects' heights: objects touching each other or bumps of
-    # the support connect there.
-    floor_cut = max(2 * plane.tolerance, 0.1 * float(np.quantile(h[band], 0.95))) if band.any() else 0.0
-    keep = band & (h > floor_cut)
-    above, h_above = pts[keep], h[keep]
-    labels = _clusters(above)
-    ids, counts = np.unique(labels, return_counts=True)
-    objects = [i for i, c in zip(ids, counts, strict=True) if c >= 300]
-    if not objects:
-        raise SystemExit("no object cluster above the support plane")
-    # An object stands on the support: its lowest points reach down to the cut (a floater, however
-    # dense and round, hovers above it). Clusters that do not stand are only used when none does.
-    standing = [i for i in objects if _stands(h_above[labels == i], floor_cut)]
-    objects = standing or objects
+    # the support connect there. Objects that touch higher up (a banana curled round an apple) come
+    # apart only further up: the clusters are also found above higher cuts (CUT_LEVELS), where the
+    # taller object stands alone.
+    top = float(np.quantile(h[band], 0.95)) if band.any() else 0.0
+    floor_cut = max(2 * plane.tolerance, CUT_LEVELS[0] * top)
     # the frame: z = plane normal, x along a horizontal axis
     ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     ex = ref - (ref @ n) * n
     ex /= np.linalg.norm(ex)
     ey = np.cross(n, ex)
     described = []
-    for i in objects:
-        c = above[labels == i]
-        uv = np.stack([c @ ex, c @ ey], 1)
-        cov = np.cov((uv - uv.mean(0)).T)
-        evals, evecs = np.linalg.eigh(cov)
-        described.append(
-            {
-                "id": int(i),
-                "count": int(len(c)),
-                "elongation": float(math.sqrt(evals[1] / max(evals[0], 1e-30))),
-                "axis": evecs[:, 1],
-                "points": c,
-                "distance": float(np.linalg.norm(c.mean(0) - centre)),
-            }
-        )
+    for level, fraction in enumerate(CUT_LEVELS if pick == "round" else CUT_LEVELS[:1]):
+        cut = max(floor_cut, fraction * top)
+        keep = band & (h > cut)
+        if keep.sum() < 300:
+            break
+        above, h_above = pts[keep], h[keep]
+        labels = _clusters(above)
+        ids, counts = np.unique(labels, return_counts=True)
+        objects = [i for i, c in zip(ids, counts, strict=True) if c >= 300]
+        # An object stands on the support (or on the cut): its lowest points reach down to it (a
+        # floater, however dense and round, hovers above it). Clusters that do not stand are only
+        # used when none does, and only above the lowest cut.
+        standing = [i for i in objects if _stands(h_above[labels == i], cut)]
+        objects = standing or (objects if level == 0 else [])
+        for i in objects:
+            c = above[labels == i]
+            uv = np.stack([c @ ex, c @ ey], 1)
+            cov = np.cov((uv - uv.mean(0)).T)
+            evals, evecs = np.linalg.eigh(cov)
+            described.append(
+                {
+                    "id": len(described),
+                    "count": int(len(c)),
+                    "cut": float(cut),
+                    "elongation": float(math.sqrt(evals[1] / max(evals[0], 1e-30))),
+                    "axis": evecs[:, 1],
+                    "points": c,
+                    "centre": c.mean(0).tolist(),
+                    "distance": float(np.linalg.norm(c.mean(0) - centre)),
+                }
+            )
+    if not described:
+        raise SystemExit("no object cluster above the support plane")
     if pick == "largest":
         chosen = max(described, key=lambda d: d["count"])
     elif pick == "elongated":
@@ -260,10 +306,8 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         "support_plane": plane.as_json(),
         "support_threshold": threshold,
         "object_height": float(height),
-        "picked": {k: v for k, v in chosen.items() if k in ("id", "count", "elongation", "distance")},
-        "clusters": [
-            {k: v for k, v in d.items() if k in ("id", "count", "elongation", "distance")} for d in described
-        ],
+        "picked": {k: v for k, v in chosen.items() if k in CLUSTER_FIELDS},
+        "clusters": [{k: v for k, v in d.items() if k in CLUSTER_FIELDS} for d in described],
     }
 
 
