@@ -60,7 +60,10 @@ learn_cages(src, tgt, CageLearnConfig(num_steps=3, refine_steps=2, batch_size=64
             eval_samples=200), progress=False)
 print("dynamo" if "torch._dynamo" in sys.modules else "no dynamo")
 """
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]), "OMP_NUM_THREADS": "1"}
+    path = os.pathsep.join(
+        filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")])
+    )
+    env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().splitlines()[-1] == "no dynamo"

@@ -251,3 +251,8 @@ def test_find_box_when_the_cameras_aim_under_the_support_and_the_objects_touch()
     assert max(res["scale"][:2]) < 0.3  # 1.4 x the apple's 0.2 (with the banana: over 0.5)
     assert 0.18 < res["object_height"] < 0.22
     assert res["picked"]["cut"] > 0.09  # above the banana's top (0.09): the apple alone
+    tallest = mod.find_box(means, np.full(len(means), 3.0), c2w, pick="tallest")
+    assert tallest["picked"]["cut"] == max(c["cut"] for c in tallest["clusters"])
+    box = OrientedBox.from_flags(tallest["center"], tallest["rotation"], tallest["scale"])
+    assert float(box.within(torch.from_numpy(apple).float()).double().mean()) > 0.95
+    assert max(tallest["scale"][:2]) < 0.3

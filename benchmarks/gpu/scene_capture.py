@@ -2,7 +2,7 @@
 and render the deformed runs.
 
 Usage (each prints what it did; see scene_capture.sh for the whole sequence):
-    python benchmarks/gpu/scene_capture.py find-box RUN/config.yml DATA OUT/box.json [--pick round]
+    python benchmarks/gpu/scene_capture.py find-box RUN/config.yml DATA OUT/box.json [--pick tallest]
     python benchmarks/gpu/scene_capture.py squash-cage CAGE.obj BOX.json OUT.obj [--up 0.6 --wide 1.25]
     python benchmarks/gpu/scene_capture.py check SRC/config.yml BOX.json OUT.json --run label=config.yml ...
     python benchmarks/gpu/scene_capture.py render BOX.json OUT_PREFIX --run label=config.yml ... (CUDA)
@@ -25,8 +25,10 @@ transformed frame, so the values go to ``--obb-*`` and to ns-export unchanged), 
    clusters of at least 300 Gaussians that stand on the support (their lowest points reach down to
    it; a floater hovers) are objects; ``--pick round`` takes the one whose footprint is
    most round (the apple), ``elongated`` the most elongated one (the banana), ``largest`` the largest;
-   for ``round`` the clusters are also found above higher cuts, where objects that touch lower down
-   (the banana curled round the apple) come apart;
+   for ``round`` and ``tallest`` the clusters are also found above higher cuts, where objects that
+   touch lower down come apart; ``tallest`` takes the cluster of the highest cut (the top of the
+   tallest object: the apple, which the banana curled round it touches up to the banana's own
+   height, where a round-looking footprint can still hold both);
 4. the box: z along the plane normal, x along the cluster's main horizontal axis, 1.4 x the cluster's
    horizontal extent, from 0.25 x its height under the support plane to 0.25 x its height above its
    top; written as ``--obb-center/--obb-rotation/--obb-scale`` values (rotation as roll-pitch-yaw).
@@ -50,8 +52,8 @@ a fraction of the median camera distance."""
 
 CUT_LEVELS = (0.1, 0.3, 0.5, 0.7)
 """Cuts above the support (fractions of the objects' 95th-percentile height) over which the clusters
-are found: the lowest for every pick, all of them for ``round`` (touching objects come apart higher
-up; the roundest cluster of any cut wins, the lowest cut on a tie)."""
+are found: the lowest for every pick, all of them for ``round`` and ``tallest`` (touching objects
+come apart higher up; for ``round`` the roundest cluster of any cut wins, the lowest cut on a tie)."""
 
 CLUSTER_FIELDS = ("id", "count", "cut", "elongation", "centre", "distance")
 
@@ -241,7 +243,7 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     ex /= np.linalg.norm(ex)
     ey = np.cross(n, ex)
     described = []
-    for level, fraction in enumerate(CUT_LEVELS if pick == "round" else CUT_LEVELS[:1]):
+    for level, fraction in enumerate(CUT_LEVELS if pick in ("round", "tallest") else CUT_LEVELS[:1]):
         cut = max(floor_cut, fraction * top)
         keep = band & (h > cut)
         if keep.sum() < 300:
@@ -276,6 +278,8 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         raise SystemExit("no object cluster above the support plane")
     if pick == "largest":
         chosen = max(described, key=lambda d: d["count"])
+    elif pick == "tallest":  # the largest cluster of the highest cut that has one
+        chosen = max(described, key=lambda d: (d["cut"], d["count"]))
     elif pick == "elongated":
         chosen = max(described, key=lambda d: d["elongation"])
     else:
@@ -542,7 +546,7 @@ def main() -> None:
     p.add_argument("config")
     p.add_argument("data")
     p.add_argument("out")
-    p.add_argument("--pick", choices=["round", "elongated", "largest"], default="round")
+    p.add_argument("--pick", choices=["tallest", "round", "elongated", "largest"], default="tallest")
     p.add_argument("--plot", default=None, help="also draw the box over the Gaussians into this PNG")
     p = sub.add_parser("squash-cage")
     p.add_argument("cage")

@@ -9,7 +9,7 @@
 #   1. ns-train splatfacto on DATA (nerfstudio-data reads transforms.json; ITERS steps, default
 #      6000, a few minutes on one H100; images are used at their size, DOWNSCALE to change it);
 #   2. the object's oriented box in the model's frame (scene_capture.py find-box: cameras' look-at
-#      point, support plane, clusters above it; PICK=round|elongated|largest, default round = the
+#      point, support plane, clusters above it; PICK=tallest|round|elongated|largest, default tallest = the
 #      apple), or the box given as OBB_CENTER / OBB_ROTATION / OBB_SCALE ("x y z" each);
 #   3. ns-cage-deform with that box: a learned cage onto a mug mesh (TARGET, default the mug of the
 #      data folder DATA lies in: <data>/meshes/mug/mujoco_mug.obj, y up), and a manual edit
@@ -27,7 +27,7 @@ cd "$(dirname "$0")/../.."
 OUT_DIR=$(mkdir -p "${1:?usage: scene_capture.sh OUT_DIR [DATA]}" && cd "$1" && pwd)
 DATA=${2:-../shared/data/multiview/fruit_mattress}
 ITERS=${ITERS:-6000}
-PICK=${PICK:-round}
+PICK=${PICK:-tallest}
 TARGET=${TARGET:-$(dirname "$(dirname "$DATA")")/meshes/mug/mujoco_mug.obj}  # DATA's data folder
 WORK=${WORK:-/tmp/scene_capture}
 LOG=$OUT_DIR/scene_capture_log.txt
