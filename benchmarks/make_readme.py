@@ -352,13 +352,16 @@ def _stage_cells(row: dict[str, Any], names: list[str]) -> list[str]:
 
 def _cli(d: dict[str, Any]) -> Table:
     stages = _stage_names(d["rows"])
+    chamfer = any("chamfer_after" in r for r in d["rows"])
     rows = [
         [r["case"], _count(r["num_gaussians"]), _num(r["wall_s"], 3), _num(r["imports_s"], 3)]
         + _stage_cells(r, stages)
         + [_num(r["other_s"], 3)]
+        + ([f"{_num(r.get('chamfer_before'))} → {_num(r.get('chamfer_after'))}"] if chamfer else [])
         for r in d["rows"]
     ]
-    return _table(["from", "N", "wall (s)", "interpreter + imports (s)", *stages, "other (s)"], rows)
+    header = ["from", "N", "wall (s)", "interpreter + imports (s)", *stages, "other (s)"]
+    return _table(header + (["Chamfer before → after"] if chamfer else []), rows)
 
 
 def _paper(d: dict[str, Any]) -> Table:
@@ -394,6 +397,35 @@ def _scene_example(d: dict[str, Any]) -> Table:
         ["job (s)", _num(c["job_seconds"], 3)],
     ]
     return _table(["check", "value"], rows)
+
+
+def _scene_capture(d: dict[str, Any]) -> Table:
+    box = d["box"]
+    rows = []
+    for label, r in d["runs"].items():
+        c = r["checks"]
+        learned = r.get("chamfer_after") is not None
+        rows.append(
+            [
+                label,
+                "yes" if c["outside_box_bitwise_equal"] else "**no**",
+                _num(c["support_max_displacement_over_box_height"], 3),
+                _num(c["object_lowest_moved_over_box_height"], 3),
+                f"{_num(c['object_height_before'], 3)} → {_num(c['object_height_after'], 3)}",
+                f"{_num(r['chamfer_before'])} → {_num(r['chamfer_after'])}" if learned else "(manual cage)",
+                len(r.get("warnings", [])),
+            ]
+        )
+    return _table(
+        ["run", "outside the box bitwise", "support in the box, largest move / box height",
+         "object's lowest point, move / box height", "object height", "Chamfer", "warnings"],
+        rows,
+    ) + [
+        "",
+        f"{d['capture']}; splatfacto {d['train_iterations']:,} iterations, {_count(d['num_gaussians'])} "
+        f"Gaussians. The box (found by `scene_capture.py find-box`, pick `{d.get('pick', 'round')}`): "
+        f"`{box['flags']}`. ns-export: {d['ns_export']}.",
+    ]  # fmt: skip
 
 
 def _generic(d: Any) -> Table:
@@ -478,6 +510,15 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         _scene_example,
     ),
     (
+        "scene_capture_*.json",
+        "An object in a real capture",
+        "`benchmarks/gpu/scene_capture.sh`: splatfacto trained on a phone capture, one fruit's box found from "
+        "the cameras and the support, then deformed twice with that box: onto a mesh by a learned cage and by "
+        "a hand-squashed cage. The checks: every Gaussian outside the box bitwise unchanged, how far the "
+        "support's Gaussians in the box and the object's lowest point moved.",
+        _scene_capture,
+    ),
+    (
         "cli_*.json",
         "The command's own wall clock",
         "`benchmarks/bench_cli.py`: the real `ns-cage-deform` in a fresh process, from launch to exit, "
@@ -538,6 +579,19 @@ IMAGES = [
     (
         "scene_example.png",
         "The built-in scene: only the selected chair changes (Gaussian centres, drawn on the CPU).",
+    ),
+    (
+        "scene_capture_renders.jpg",
+        "The real capture: the apple (box drawn in yellow) deformed by a learned cage onto a mug and by a "
+        "hand-squashed cage, each run rendered by its own model from training cameras.",
+    ),
+    (
+        "scene_capture_zoom.jpg",
+        "The same renders, zoomed onto the apple and where it meets the banana and the mattress.",
+    ),
+    (
+        "scene_capture_box.png",
+        "The box find-box chose: top and side views of the opaque Gaussians, those inside in red.",
     ),
     ("lambda_strip.png", "The viewer's λ slider, driven as the viewer does (−0.25 … 1.25)."),
     (
