@@ -633,6 +633,26 @@ def _otsu_threshold(values: np.ndarray, bins: int = 128) -> float:
     return float(edges[int(np.argmax(between)) + 1])
 
 
+def kth_neighbour_distance(points: Tensor, k: int, tree: bool | None = None) -> np.ndarray:
+    """[P] float64 distance of each of ``points`` [P, 3] to its k-th nearest other point.
+
+    ``tree`` (default: on the CPU) asks scipy's k-d tree; otherwise the exhaustive search of
+    :func:`cagegs_ns.ops.chamfer.knn_indices` runs on the points' device in float64 and the k + 1
+    candidates' distances are taken exactly (on a GPU: milliseconds for the samples of a job, and
+    no scipy import, which costs a fresh process half a second).
+    """
+    if tree if tree is not None else points.device.type == "cpu":
+        from scipy.spatial import cKDTree
+
+        pts = points.detach().to("cpu", torch.float64).numpy()
+        return cKDTree(pts).query(pts, k=k + 1)[0][:, k]
+    from cagegs_ns.ops.chamfer import knn_indices
+
+    p = points.detach().to(torch.float64)
+    idx = knn_indices(p, p, k + 1)
+    return (p[:, None, :] - p[idx]).norm(dim=-1).amax(1).cpu().numpy()
+
+
 def split_sparse_samples(
     points: Tensor, k: int = 8, ratio: float = 6.0, min_fraction: float = 0.01, max_fraction: float = 0.5
 ) -> DensitySplit:
@@ -665,10 +685,7 @@ def split_sparse_samples(
 
     if n <= 4 * (k + 1):
         return whole(float("nan"))
-    from scipy.spatial import cKDTree
-
-    dist, _ = cKDTree(pts).query(pts, k=k + 1)
-    spacing = np.maximum(dist[:, k], 1e-300)
+    spacing = np.maximum(kth_neighbour_distance(points, k), 1e-300)
     logs = np.log(spacing)
     dense = logs <= _otsu_threshold(logs)
     frac_sparse = 1.0 - dense.mean()

@@ -118,3 +118,43 @@ def test_graph_adam_matches_torch_capturable_adam_on_cuda():
     if not torch.cuda.is_available():
         pytest.skip("needs CUDA")
     _graph_adam_run("cuda")
+
+
+@pytest.mark.cuda
+def test_a_cuda_job_does_not_import_scipy(tmp_path):
+    """On CUDA the whole job (a .ply in, a mesh target, a .ply out) runs without scipy, whose import
+    costs a fresh process about half a second (the density split searches neighbours on the GPU)."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    _no_scipy_job(tmp_path, "cuda", expect_scipy=False)
+
+
+def _no_scipy_job(tmp_path: Path, device: str, expect_scipy: bool) -> None:
+    from cagegs_ns.example import make_procedural_splats, make_procedural_target_mesh
+    from cagegs_ns.io.ply import write_gaussian_ply
+
+    make_procedural_target_mesh().export(tmp_path / "target.obj")
+    write_gaussian_ply(tmp_path / "src.ply", make_procedural_splats(n=5000, sh_degree=1, seed=0))
+    code = f"""
+import sys
+from dataclasses import replace
+from pathlib import Path
+from cagegs_ns import Job, Output, Runtime, Source, Target, run
+tmp = Path({str(tmp_path)!r})
+job = Job.from_preset("default", source=Source(ply=tmp / "src.ply"), target=Target(path=tmp / "target.obj"),
+                      output=Output(output_ply=tmp / "out.ply"), runtime=Runtime(device={device!r}, progress=False))
+run(replace(job, learn=replace(job.learn, num_steps=20, refine_steps=5)))
+print("scipy.spatial" in sys.modules)
+"""
+    path = os.pathsep.join(
+        filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")])
+    )
+    env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split()[-1] == str(expect_scipy), res.stdout[-500:]
+
+
+def test_the_no_scipy_job_script_runs_on_the_cpu(tmp_path):
+    """The CUDA test's job, on the CPU, where the k-d trees do import scipy (the check can fail)."""
+    _no_scipy_job(tmp_path, "cpu", expect_scipy=True)

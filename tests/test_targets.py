@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +32,8 @@ from cagegs_ns.targets import (
     yaw_rotation,
 )
 from cagegs_ns.types import Splats
+
+REPO = Path(__file__).resolve().parents[1]
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -598,6 +603,34 @@ def test_split_sparse_samples_finds_the_object_among_floaters():
     assert split.spacing_sparse > 6 * split.spacing_dense
     lo, hi = np.array(split.bbox_dense[0]), np.array(split.bbox_dense[1])
     assert np.allclose(hi - lo, [0.3, 0.5, 0.3], atol=0.01)
+
+
+def test_kth_neighbour_distance_without_the_tree_is_the_trees(monkeypatch):
+    """The exhaustive search (what a GPU runs, without importing scipy) gives the k-d tree's
+    spacings, and the same split of the object from its floaters."""
+    from cagegs_ns.ops import chamfer
+    from cagegs_ns.targets import kth_neighbour_distance
+
+    monkeypatch.setattr(chamfer, "KD_TREE_MIN_PAIRS", float("inf"))  # no tree inside knn_indices either
+    pts, n_obj = _object_and_sheet()
+    pts = torch.cat([pts, pts[:50]])  # duplicated points: a distance of 0 among the neighbours
+    tree, exhaustive = kth_neighbour_distance(pts, 8, tree=True), kth_neighbour_distance(pts, 8, tree=False)
+    np.testing.assert_allclose(exhaustive, tree, rtol=1e-12, atol=1e-15)
+    code = """
+import sys, torch
+from cagegs_ns.ops import chamfer
+from cagegs_ns.targets import kth_neighbour_distance
+chamfer.KD_TREE_MIN_PAIRS = float("inf")
+kth_neighbour_distance(torch.rand(2000, 3, dtype=torch.float64), 8, tree=False)
+print("scipy.spatial" in sys.modules)
+"""
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split()[-1] == "False"
 
 
 @pytest.mark.parametrize("case", ["box", "graded", "scene"])
