@@ -11,8 +11,8 @@ package's procedural splat against 30,000 samples of its procedural target mesh,
                      ``torch.linalg.eigh`` / ``solve`` for the patch normals
     eager_sync_free  eager, with the sync-free 3x3 kernels
 
-(The committed H100 result of 2026-12-13 was run before eager steps switched back to the solvers:
-there its "eager" row is today's ``eager_sync_free`` and its "eager_eigh" row today's ``eager``.)
+(The committed H100 result was run before eager steps switched back to the solvers: there its
+"eager" row is today's ``eager_sync_free`` and its "eager_eigh" row today's ``eager``.)
 
 A first untimed run warms up the process (CUDA kernels, cuBLAS). Each mode then runs ``--repeats``
 times; the median is reported with the Chamfer distance after learning (normalised frame).
