@@ -377,7 +377,7 @@ class Outcome:
         config_path: the new run's config.yml (None when only a .ply was written).
         report: the report (as written into deform_report.json).
         splats: the deformed Gaussians.
-        timings: seconds per stage.
+        timings: seconds per stage (on CUDA first ``cuda_init``, the first CUDA call of the job).
         ply_path: the .ply written, if any.
     """
 
@@ -410,6 +410,14 @@ class _StageTimer:
         self.seconds: dict[str, float] = {}
         self._t0 = 0.0
         self._name = ""
+
+    def first_cuda_call(self) -> None:
+        """Times the process's first CUDA call as a stage of its own, ``cuda_init``: the context's
+        creation (a large part of a fresh process's start on a GPU; near 0 once it exists), which
+        the first stage's synchronisation would otherwise pay before its clock starts."""
+        t0 = time.perf_counter()
+        torch.cuda.synchronize(self.device)
+        self.seconds["cuda_init"] = time.perf_counter() - t0
 
     def __call__(self, name: str) -> _StageTimer:
         self._name = name
@@ -1199,6 +1207,8 @@ def run(job: Job) -> Outcome:
     device = location.device
     seed = job.runtime.seed
     timer = _StageTimer(device)
+    if device.type == "cuda":
+        timer.first_cuda_call()
     report: dict[str, Any] = {
         "cagegs_ns_version": cagegs_ns.__version__,
         "device": str(device),

@@ -123,7 +123,8 @@ def test_graph_adam_matches_torch_capturable_adam_on_cuda():
 @pytest.mark.cuda
 def test_a_cuda_job_does_not_import_scipy(tmp_path):
     """On CUDA the whole job (a .ply in, a mesh target, a .ply out) runs without scipy, whose import
-    costs a fresh process about half a second (the density split searches neighbours on the GPU)."""
+    costs a fresh process about half a second (the density split searches neighbours on the GPU),
+    and times the CUDA context's creation as its first stage."""
     if not torch.cuda.is_available():
         pytest.skip("needs CUDA")
     _no_scipy_job(tmp_path, "cuda", expect_scipy=False)
@@ -143,8 +144,8 @@ from cagegs_ns import Job, Output, Runtime, Source, Target, run
 tmp = Path({str(tmp_path)!r})
 job = Job.from_preset("default", source=Source(ply=tmp / "src.ply"), target=Target(path=tmp / "target.obj"),
                       output=Output(output_ply=tmp / "out.ply"), runtime=Runtime(device={device!r}, progress=False))
-run(replace(job, learn=replace(job.learn, num_steps=20, refine_steps=5)))
-print("scipy.spatial" in sys.modules)
+outcome = run(replace(job, learn=replace(job.learn, num_steps=20, refine_steps=5)))
+print(next(iter(outcome.timings)), "scipy.spatial" in sys.modules)
 """
     path = os.pathsep.join(
         filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")])
@@ -152,7 +153,9 @@ print("scipy.spatial" in sys.modules)
     env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert res.stdout.split()[-1] == str(expect_scipy), res.stdout[-500:]
+    # on CUDA the context's creation is timed first, as its own stage
+    first = "cuda_init" if device == "cuda" else "resolve_target"
+    assert res.stdout.split()[-2:] == [first, str(expect_scipy)], res.stdout[-500:]
 
 
 def test_the_no_scipy_job_script_runs_on_the_cpu(tmp_path):
