@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from _subprocess import repo_env
 
 from cagegs_ns.cage import learn
 
@@ -60,10 +60,7 @@ learn_cages(src, tgt, CageLearnConfig(num_steps=3, refine_steps=2, batch_size=64
             eval_samples=200), progress=False)
 print("dynamo" if "torch._dynamo" in sys.modules else "no dynamo")
 """
-    path = os.pathsep.join(
-        filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")])
-    )
-    env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+    env = repo_env(OMP_NUM_THREADS="1")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().splitlines()[-1] == "no dynamo"
@@ -147,10 +144,7 @@ job = Job.from_preset("default", source=Source(ply=tmp / "src.ply"), target=Targ
 outcome = run(replace(job, learn=replace(job.learn, num_steps=20, refine_steps=5)))
 print(next(iter(outcome.timings)), "scipy.spatial" in sys.modules)
 """
-    path = os.pathsep.join(
-        filter(None, [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")])
-    )
-    env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+    env = repo_env(OMP_NUM_THREADS="1")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     # on CUDA the context's creation is timed first, as its own stage

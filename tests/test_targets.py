@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _subprocess import repo_env
 from torch import Tensor
 
 from cagegs_ns import targets
@@ -32,8 +32,6 @@ from cagegs_ns.targets import (
     yaw_rotation,
 )
 from cagegs_ns.types import Splats
-
-REPO = Path(__file__).resolve().parents[1]
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -624,10 +622,7 @@ chamfer.KD_TREE_MIN_PAIRS = float("inf")
 kth_neighbour_distance(torch.rand(2000, 3, dtype=torch.float64), 8, tree=False)
 print("scipy.spatial" in sys.modules)
 """
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
-    }
+    env = repo_env()
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.split()[-1] == "False"

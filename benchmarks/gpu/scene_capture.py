@@ -209,7 +209,9 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
     near = opaque & finite & (np.abs(safe - centre) < half).all(1)
     pts = means[near]
     if len(pts) < 500:
-        raise SystemExit(f"only {len(pts)} opaque Gaussians within {half:.3g} of the look-at point")
+        raise SystemExit(
+            f"only {len(pts)} opaque Gaussians within {half:.3g} of the cube's centre over the support"
+        )
     # the neighbourhood is a cube (not a ball): a support under the objects then reaches across it
     region = AxisBox(tuple(centre - half), tuple(centre + half))
     plane = None
@@ -259,6 +261,7 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
         objects = standing or (objects if level == 0 else [])
         for i in objects:
             c = above[labels == i]
+            mean = c.mean(0)
             uv = np.stack([c @ ex, c @ ey], 1)
             cov = np.cov((uv - uv.mean(0)).T)
             evals, evecs = np.linalg.eigh(cov)
@@ -270,8 +273,8 @@ def find_box(means: np.ndarray, opac_logit: np.ndarray, c2w: np.ndarray, pick: s
                     "elongation": float(math.sqrt(evals[1] / max(evals[0], 1e-30))),
                     "axis": evecs[:, 1],
                     "points": c,
-                    "centre": c.mean(0).tolist(),
-                    "distance": float(np.linalg.norm(c.mean(0) - centre)),
+                    "centre": mean.tolist(),
+                    "distance": float(np.linalg.norm(mean - centre)),
                 }
             )
     if not described:
