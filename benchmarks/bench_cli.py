@@ -15,6 +15,10 @@ fresh process and is broken into:
 - ``other_s``: the rest of the wall clock (argument parsing, imports done inside stages that the
   stage timer does not see, exit).
 
+On CUDA the fused kernel of ``cagegs_ns.ops.native`` is built (or found in its cache) in a child
+process first, as a user's first run on a machine does once; that time is kept apart as
+``native_kernel`` and is in no row.
+
 ``--importtime`` runs each case once more under ``python -X importtime`` and keeps the slowest
 imports (cumulative). ``--extra`` passes more flags to every command (e.g. the paper's settings).
 Writes ``benchmarks/results/cli_<machine>_<device>.json`` (or ``--out``) with the machine, the load
@@ -151,6 +155,22 @@ def load_now() -> list[float] | None:
     return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
 
 
+def native_kernel(env: dict, device: str) -> dict | None:
+    """On CUDA: builds the fused kernel (or loads it from its cache) in a child process and returns
+    whether it is available and the seconds it took; None on the CPU, where no kernel is built."""
+    if device != "cuda":
+        return None
+    code = (
+        "import time; t = time.perf_counter(); from cagegs_ns.ops import native; "
+        "ok = native.available('cuda'); print(ok, time.perf_counter() - t)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    words = res.stdout.split()
+    if res.returncode != 0 or len(words) < 2:
+        return {"available": False, "seconds": float("nan"), "error": res.stderr[-500:]}
+    return {"available": words[-2] == "True", "seconds": float(words[-1])}
+
+
 def prepare(tmp: Path, n: int, cases: list[str], env: dict) -> dict[str, Path]:
     """Makes the inputs (a .ply and/or a splatfacto run of n Gaussians, the target mesh) in a child
     process, so that this process imports nothing heavy."""
@@ -279,6 +299,13 @@ def main() -> None:
         f"interpreter {base['interpreter_s']:.2f}s, imports of the command {base['imports_s']:.2f}s",
         flush=True,
     )
+    kernel = native_kernel(env, args.device)
+    if kernel is not None:
+        print(
+            f"fused kernel {'ready' if kernel['available'] else 'unavailable'} in {kernel['seconds']:.2f}s "
+            "(built once per machine, not timed in the rows)",
+            flush=True,
+        )
     rows = []
     for n in args.n:
         t0 = time.perf_counter()
@@ -320,6 +347,7 @@ def main() -> None:
         "command": portable_command([sys.executable, *sys.argv]),
         "omp_num_threads": args.threads,
         "baselines": base,
+        "native_kernel": kernel,
         "rows": rows,
     }
     out.write_text(json.dumps(payload, indent=1))

@@ -693,12 +693,16 @@ def load_source(source: Source) -> SourceResult:
     return result
 
 
-def _filter_sparse_samples(points: torch.Tensor, source_filter: str) -> tuple[torch.Tensor, str | None, dict]:
+def _filter_sparse_samples(
+    points: torch.Tensor, source_filter: str, device: torch.device | None = None
+) -> tuple[torch.Tensor, str | None, dict]:
     """Split the samples into a dense core and scattered Gaussians; with ``density`` keep the core.
+    The neighbour search runs on ``device`` (default: the points'; on a GPU it needs no scipy).
     Returns (samples, a warning or None, report)."""
     from cagegs_ns.targets import split_sparse_samples
 
-    split = split_sparse_samples(points)
+    split = split_sparse_samples(points if device is None else points.to(device))
+    split = replace(split, dense=split.dense.to(points.device))
     info: dict[str, Any] = {"filter": source_filter, "split": split.split}
     if not split.split:
         return points, None, info
@@ -731,7 +735,12 @@ def _filter_sparse_samples(points: torch.Tensor, source_filter: str) -> tuple[to
 
 
 def select(
-    splats: Splats, selection: Selection, *, seed: int = 0, density_check: bool = True
+    splats: Splats,
+    selection: Selection,
+    *,
+    seed: int = 0,
+    density_check: bool = True,
+    device: torch.device | None = None,
 ) -> SelectionResult:
     """Opacity-weighted source samples inside the crop box, optionally without scattered Gaussians.
 
@@ -740,6 +749,7 @@ def select(
         selection: crop box, density filter, number of samples.
         seed: sampling seed.
         density_check: look for scattered Gaussians (warn, or drop them with the density filter).
+        device: where the density check searches neighbours (default: the samples' device).
     """
     from cagegs_ns.targets import sample_source_points
 
@@ -751,7 +761,7 @@ def select(
     points = sample_source_points(splats, selection.num_samples, crop_box=crop, seed=seed)
     if not density_check:
         return SelectionResult(points)
-    points, note, info = _filter_sparse_samples(points, selection.source_filter)
+    points, note, info = _filter_sparse_samples(points, selection.source_filter, device)
     return SelectionResult(points, {"source_density": info}, [note] if note else [])
 
 
@@ -1244,7 +1254,9 @@ def run(job: Job) -> Outcome:
     box = job.selection.box()
     if target.kind == "shape" or job.selection.crop_box is not None or box is not None:
         with timer("select"):
-            selection = select(splats, job.selection, seed=seed, density_check=target.kind == "shape")
+            selection = select(
+                splats, job.selection, seed=seed, density_check=target.kind == "shape", device=device
+            )
         notes += selection.notes
         report.update(selection.report)
 

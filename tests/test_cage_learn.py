@@ -664,3 +664,37 @@ def test_rate_schedule_reaches_every_step(device):
     assert full.cuda_graph == (device.type == "cuda")
     assert len(set(totals[10:21])) > 1 and len(set(totals[21:30])) == 1  # network stage: 21 = 0.7 * 30
     assert len(set(totals[30:44])) > 1 and len(set(totals[44:50])) == 1  # refinement: 14 = 0.7 * 20
+
+
+def test_learning_with_the_fused_coordinates_gives_the_same_cages(monkeypatch):
+    """The fused kernel (on CUDA by default) learns the same cages as PyTorch's formula: here both
+    run on the CPU, the kernel switched on as learn_cages does on a GPU."""
+    from cagegs_ns.cage import learn as learn_mod
+    from cagegs_ns.ops import native
+
+    if not native.available("cpu", warn=False):
+        pytest.skip("no C++ compiler to build the CPU kernel")
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [1.0, 0.5, 0.4], dtype=torch.float64
+    )
+    tgt = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [0.5, 1.0, 0.4], dtype=torch.float64
+    )
+    cfg = CageLearnConfig(num_steps=40, refine_steps=10, batch_size=256, encoder_points=512)
+    ref = learn_cages(src, tgt, cfg, progress=False)
+    calls = []
+    real_phi = native.phi
+
+    def counting_phi(*args):
+        calls.append(args[0].shape[0])
+        return real_phi(*args)
+
+    monkeypatch.setattr(native, "phi", counting_phi)
+    monkeypatch.setattr(learn_mod, "_use_fused_kernel", lambda cfg, device: True)
+    got = learn_cages(src, tgt, cfg, progress=False)
+    assert got.fused_mvc and not ref.fused_mvc
+    assert len(calls) > 30  # every unfrozen step, the pool's and the evaluation's coordinates
+    assert torch.allclose(got.cage_src.verts, ref.cage_src.verts, rtol=0, atol=1e-7)
+    assert torch.allclose(got.cage_dst.verts, ref.cage_dst.verts, rtol=0, atol=1e-7)
+    assert abs(got.chamfer_after - ref.chamfer_after) < 1e-7

@@ -302,3 +302,96 @@ def test_basis_kernel_flags_surface_points(cpu_kernel):
     pts = torch.cat([verts[:3], verts[faces[:2]].mean(1), _points(10, seed=4, radius=0.3)])
     _, _, flag = native.basis(pts, verts, faces, float(bbox_diagonal(verts)))
     assert flag[:5].all() and not flag[5:].any()
+
+
+# ---- the learning kernel: phi and its gradient with respect to the cage vertices ----
+
+
+def _phi_and_vertex_grad(points, verts, faces, weights, fused: bool):
+    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+
+    v = verts.clone().requires_grad_(True)
+    with fused_kernel(fused):
+        phi, wsum = mean_value_coordinates(points, v, faces)
+        (grad,) = torch.autograd.grad((phi * weights).sum(), v)
+    return phi.detach(), wsum, grad
+
+
+def test_learning_kernel_matches_autograd_inside_on_and_outside_the_cage(device, cpu_kernel):
+    """The fused coordinates and their vertex gradient equal PyTorch's formula and autograd: inside
+    (to round-off), on a vertex and on a face (the snapping and its barycentric gradient), and
+    outside away from the faces' planes."""
+    if device.type == "cuda" and not native.available(device, warn=False):
+        pytest.fail(f"CUDA is present but the CUDA kernel did not build: {native._ERRORS}")
+    verts, faces = _lumpy_cage(3)
+    inside = _points(600, seed=4, radius=0.5)
+    on_vertex = verts[[0, 7]]
+    on_face = verts[faces[[2, 11]]].mean(1)
+    outside = _points(400, seed=5, radius=2.5)
+    outside = outside[outside.norm(dim=1) > 1.8]
+    pts = torch.cat([inside, on_vertex, on_face, outside]).to(device)
+    v, f = verts.to(device), faces.to(device)
+    g = torch.randn(pts.shape[0], verts.shape[0], generator=torch.Generator().manual_seed(6), dtype=F64)
+    g = g.to(device)
+    phi_t, w_t, _ = _phi_and_vertex_grad(pts, v, f, g, fused=False)
+    phi_k, w_k, _ = _phi_and_vertex_grad(pts, v, f, g, fused=True)
+    n_in = inside.shape[0]
+    err = (phi_k - phi_t).abs().amax(1)
+    assert err[: n_in + 4].max() < 1e-13  # inside and on the surface: round-off
+    assert err[n_in + 4 :].max() < 1e-8  # outside, sums of large weights of both signs
+    assert torch.allclose(w_k, w_t, rtol=1e-8, atol=0)
+    assert torch.equal(w_k[600:604], torch.ones(4, dtype=F64, device=device))  # snapped rows: W = 1
+    assert torch.allclose(phi_k[600:602].sum(1), torch.ones(2, dtype=F64, device=device))
+
+    def row_grads(rows, fused):
+        mask = torch.zeros_like(g)
+        mask[rows] = 1.0
+        return _phi_and_vertex_grad(pts, v, f, g * mask, fused)[2]
+
+    groups = {
+        "inside": slice(0, n_in),
+        "on a face": slice(n_in + 2, n_in + 4),
+        "outside": slice(n_in + 4, None),
+    }
+    for name, rows in groups.items():
+        ref, got = row_grads(rows, False), row_grads(rows, True)
+        rel = (got - ref).abs().max() / ref.abs().max()
+        # outside, near other faces' planes, the formula is ill-conditioned (see above)
+        assert rel < (1e-3 if name == "outside" else 1e-12), (name, rel)
+    on_vertex_rows = slice(n_in, n_in + 2)  # one-hot rows: no gradient on either path
+    assert not row_grads(on_vertex_rows, True).any() and not row_grads(on_vertex_rows, False).any()
+
+
+def test_learning_kernel_is_deterministic_and_leaves_points_without_gradient(cpu_kernel):
+    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+
+    verts, faces = _lumpy_cage(1)
+    pts = _points(300, seed=2, radius=0.6)
+    g = torch.randn(300, verts.shape[0], generator=torch.Generator().manual_seed(3), dtype=F64)
+    runs = [_phi_and_vertex_grad(pts, verts, faces, g, fused=True) for _ in range(2)]
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][2], runs[1][2])
+    # points that need a gradient, or float32 inputs, stay on the PyTorch path (which gives it)
+    p = pts.clone().requires_grad_(True)
+    with fused_kernel():
+        phi, _ = mean_value_coordinates(p, verts, faces)
+        (gp,) = torch.autograd.grad(phi.sum(), p)
+    assert gp.shape == p.shape
+    with fused_kernel():
+        phi32, _ = mean_value_coordinates(pts.float(), verts.float(), faces)
+    assert phi32.dtype == torch.float32
+
+
+def test_learning_kernel_under_forward_mode_ad_falls_back(cpu_kernel):
+    """Exact Jacobians take forward-mode derivatives through the coordinates; the kernel has none,
+    so dual inputs stay on the PyTorch path."""
+    import torch.autograd.forward_ad as fwAD
+
+    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+
+    verts, faces = _lumpy_cage(2)
+    pts = _points(50, seed=7, radius=0.5)
+    with fwAD.dual_level(), fused_kernel():
+        dual = fwAD.make_dual(pts, torch.ones_like(pts))
+        phi, _ = mean_value_coordinates(dual, verts, faces)
+        tangent = fwAD.unpack_dual(phi).tangent
+    assert tangent is not None and torch.isfinite(tangent).all()

@@ -7,13 +7,18 @@ Conventions:
 
 All maths runs in float64. Every function here is written without in-place updates and with
 guarded denominators, so reverse-mode (cage learning) and forward-mode AD (exact Jacobians) both
-flow through it.
+flow through it. Within :func:`fused_kernel` (cage learning), float64 coordinates with respect to
+a cage whose vertices are the variables come from the fused kernel of
+:mod:`cagegs_ns.ops.native` instead: the same formula, snapping and values, with the gradient
+with respect to the vertices in one pass.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterator
+from contextvars import ContextVar
 
 import torch
 from torch import Tensor
@@ -158,6 +163,56 @@ def mvc_unnormalised(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tens
     return w, on_vertex | on_face
 
 
+_FUSED: ContextVar[bool] = ContextVar("cagegs_fused_mvc", default=False)
+
+
+@contextlib.contextmanager
+def fused_kernel(enabled: bool = True) -> Iterator[None]:
+    """Within the block, :func:`mean_value_coordinates` of float64 points that need no gradient
+    (the cage's vertices may) runs the fused kernel (:func:`cagegs_ns.ops.native.phi`, its
+    backward :func:`~cagegs_ns.ops.native.phi_vjp`): two launches forward and a few backward
+    where PyTorch's autograd runs about 660 small kernels for a learning step's 1024 points
+    (kernel launches bound a CUDA-graphed step). The caller checks that the kernel is available
+    (:func:`cagegs_ns.ops.native.available`) before entering; ``wsum`` is then not differentiable."""
+    token = _FUSED.set(enabled)
+    try:
+        yield
+    finally:
+        _FUSED.reset(token)
+
+
+def _use_fused(points: Tensor, verts: Tensor) -> bool:
+    if not _FUSED.get() or points.requires_grad or points.device != verts.device:
+        return False
+    if points.dtype != torch.float64 or verts.dtype != torch.float64:
+        return False
+    from torch.autograd.forward_ad import unpack_dual
+
+    return unpack_dual(verts).tangent is None and unpack_dual(points).tangent is None
+
+
+class _FusedCoordinates(torch.autograd.Function):
+    """phi and W by the fused kernel; the backward gives the cage vertices' gradient only."""
+
+    @staticmethod
+    def forward(ctx, points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
+        from cagegs_ns.ops import native
+
+        phi, wsum, wraw, mode = native.phi(points, verts, faces)
+        ctx.save_for_backward(points, verts, faces, phi, wraw, mode)
+        ctx.mark_non_differentiable(wsum)
+        return phi, wsum
+
+    @staticmethod
+    def backward(ctx, grad_phi: Tensor | None, _grad_wsum: Tensor | None):
+        from cagegs_ns.ops import native
+
+        points, verts, faces, phi, wraw, mode = ctx.saved_tensors
+        if grad_phi is None or not ctx.needs_input_grad[1]:
+            return None, None, None
+        return None, native.phi_vjp(points, verts, faces, phi, wraw, mode, grad_phi), None
+
+
 def mean_value_coordinates(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
     """Normalised mean value coordinates (no chunking; differentiable).
 
@@ -170,6 +225,8 @@ def mean_value_coordinates(points: Tensor, verts: Tensor, faces: Tensor) -> tupl
         phi: [P, V] coordinates, rows sum to 1, ``phi @ verts == points`` (linear precision).
         wsum: [P] unnormalised sum W: > 0 inside the cage, < 0 outside.
     """
+    if _use_fused(points, verts):
+        return _FusedCoordinates.apply(points, verts, faces)
     w, on_surface = mvc_unnormalised(points, verts, faces)
     wsum = w.sum(1)
     safe = torch.where(wsum.abs() > 1e-300, wsum, torch.ones_like(wsum))

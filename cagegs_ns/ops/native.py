@@ -7,7 +7,11 @@ numbers with three tangents): on CUDA it is built with ``nvcc`` for the GPU's ow
 the CPU with the system C++ compiler (threads over points). Both are plain C libraries loaded with
 ``ctypes``: no PyTorch headers, so a build takes seconds, not the minutes of a torch extension.
 A second entry point (:func:`basis`) gives the MVC weights and their gradients themselves, which
-:class:`~cagegs_ns.cage.edit.CageField` stores for live editing.
+:class:`~cagegs_ns.cage.edit.CageField` stores for live editing. A third pair (:func:`phi` and
+:func:`phi_vjp`) serves cage learning, where the cage vertices are the variables: the normalised
+coordinates with the PyTorch path's surface snapping, and their vector-Jacobian product with
+respect to the vertices, in a handful of launches instead of the hundreds of small kernels that
+PyTorch's autograd runs for the same formula.
 
 Builds are cached under ``$CAGEGS_CACHE`` (default ``~/.cache/cagegs_ns``), keyed by the source,
 the compiler and its flags. ``CAGEGS_NATIVE=0`` turns the kernel off; a missing compiler or a
@@ -62,6 +66,36 @@ _BASIS_ARGTYPES = [
     ctypes.c_void_p,  # basis
     ctypes.c_void_p,  # wsum
     ctypes.c_void_p,  # flag
+]
+
+
+_PHI_ARGTYPES = [
+    ctypes.c_void_p,  # points
+    ctypes.c_int64,  # num_p
+    ctypes.c_void_p,  # verts
+    ctypes.c_int64,  # num_v
+    ctypes.c_void_p,  # faces
+    ctypes.c_int64,  # num_f
+    ctypes.c_void_p,  # wf (scratch [P, F, 3])
+    ctypes.c_void_p,  # status (scratch [P, F])
+    ctypes.c_void_p,  # phi
+    ctypes.c_void_p,  # wsum
+    ctypes.c_void_p,  # wraw
+    ctypes.c_void_p,  # mode
+]
+
+_PHI_VJP_ARGTYPES = [
+    ctypes.c_void_p,  # points
+    ctypes.c_int64,  # num_p
+    ctypes.c_void_p,  # verts
+    ctypes.c_int64,  # num_v
+    ctypes.c_void_p,  # faces
+    ctypes.c_int64,  # num_f
+    ctypes.c_void_p,  # phi
+    ctypes.c_void_p,  # wraw
+    ctypes.c_void_p,  # mode
+    ctypes.c_void_p,  # grad_phi
+    ctypes.c_void_p,  # gpair (out [P, F, 9])
 ]
 
 
@@ -168,7 +202,13 @@ def _build(key: str) -> ctypes.CDLL:
         raise NativeBuildError(f"could not load {lib_path}: {exc}") from exc
     tail = [ctypes.c_int] if key == "cpu" else [ctypes.c_void_p, ctypes.c_int]
     suffix = "cpu" if key == "cpu" else "cuda"
-    for name, argtypes in (("jacobian", _ARGTYPES), ("basis", _BASIS_ARGTYPES)):
+    entry_points = (
+        ("jacobian", _ARGTYPES),
+        ("basis", _BASIS_ARGTYPES),
+        ("phi", _PHI_ARGTYPES),
+        ("phi_vjp", _PHI_VJP_ARGTYPES),
+    )
+    for name, argtypes in entry_points:
         fn = getattr(lib, f"cagegs_mvc_{name}_{suffix}")
         fn.argtypes = argtypes + tail
         fn.restype = ctypes.c_int
@@ -306,3 +346,60 @@ def basis(points: Tensor, verts: Tensor, faces: Tensor, scale: float) -> tuple[T
     ]  # fmt: skip
     _launch(lib, "basis", args, device)
     return out, wsum, flag.bool()
+
+
+def phi(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Normalised mean value coordinates by the kernel, as :func:`cagegs_ns.ops.mvc.mean_value_coordinates`
+    computes them (vertex and face snapping included), plus what :func:`phi_vjp` needs.
+
+    No host-device synchronisation: safe inside a CUDA graph capture once the library is loaded.
+
+    Args:
+        points: [P, 3] float64 points; verts: [V, 3] float64 cage; faces: [F, 3] int64, outward.
+
+    Returns:
+        phi [P, V], wsum [P] (W; 1 on the surface), wraw [P] (the sum of the row's weights before
+        normalisation) and mode [P] int32 (-1: the MVC formula, -2: on a vertex, f >= 0: on face f).
+    """
+    device = points.device
+    lib = load(device)
+    pts = points.detach().to(torch.float64).contiguous()
+    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    num, num_v, num_f = pts.shape[0], vs.shape[0], fc.shape[0]
+    wf = torch.empty(num, num_f, 3, dtype=torch.float64, device=device)
+    status = torch.empty(num, num_f, dtype=torch.uint8, device=device)
+    out = torch.empty(num, num_v, dtype=torch.float64, device=device)
+    wsum = torch.empty(num, dtype=torch.float64, device=device)
+    wraw = torch.empty(num, dtype=torch.float64, device=device)
+    mode = torch.empty(num, dtype=torch.int32, device=device)
+    args = [
+        pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), num_f, wf.data_ptr(), status.data_ptr(),
+        out.data_ptr(), wsum.data_ptr(), wraw.data_ptr(), mode.data_ptr(),
+    ]  # fmt: skip
+    _launch(lib, "phi", args, device)
+    return out, wsum, wraw, mode
+
+
+def phi_vjp(
+    points: Tensor, verts: Tensor, faces: Tensor, phi_: Tensor, wraw: Tensor, mode: Tensor, grad_phi: Tensor
+) -> Tensor:
+    """Gradient [V, 3] of ``(grad_phi * phi).sum()`` with respect to the cage vertices, for the
+    outputs of :func:`phi` (same points, cage and faces). Deterministic: per point-face pair the
+    kernel writes nine partial derivatives, which are summed in a fixed order."""
+    device = points.device
+    lib = load(device)
+    pts = points.detach().to(torch.float64).contiguous()
+    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    num, num_v, num_f = pts.shape[0], vs.shape[0], fc.shape[0]
+    g = grad_phi.detach().to(torch.float64).contiguous()
+    gpair = torch.empty(num, num_f, 9, dtype=torch.float64, device=device)
+    args = [
+        pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), num_f, phi_.data_ptr(), wraw.data_ptr(),
+        mode.data_ptr(), g.data_ptr(), gpair.data_ptr(),
+    ]  # fmt: skip
+    _launch(lib, "phi_vjp", args, device)
+    per_corner = gpair.sum(0).reshape(num_f * 3, 3)  # [(face, corner), xyz]
+    incidence = fc.reshape(-1)[:, None] == torch.arange(num_v, device=device)[None, :]
+    return incidence.to(torch.float64).T @ per_corner

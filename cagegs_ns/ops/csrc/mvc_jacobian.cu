@@ -20,6 +20,14 @@
 //   mapped [P,3] f64, jac [P,3,3] f64 (row-major, J[i][j] = d mu'_i / d x_j), wsum [P] f64,
 //   flag [P] u8 (1: recompute this point in PyTorch); the basis entry writes basis [P,4,V] f64
 //   (row 0 phi, rows 1..3 d phi / dx, dy, dz) instead of mapped and jac.
+//
+// A third pair of entry points serves cage learning, where the cage vertices are the variables:
+// the normalised weights phi [P, V] of points with respect to a cage (including the vertex and
+// face snapping of the PyTorch path) and the vector-Jacobian product of phi with respect to the
+// cage vertices. Both run one thread per point-face pair and write per-pair results that a
+// per-point pass (forward) or PyTorch's sum (backward) reduces in a fixed order, so results are
+// deterministic. The derivative is forward-mode with nine tangents, the coordinates of the face's
+// three vertices; d(v - x)/dv = I.
 
 #include <math.h>
 #include <stdint.h>
@@ -223,6 +231,313 @@ HD int point_basis(const double* p, const double* verts, int64_t num_v, const in
   return bad;
 }
 
+
+// ---- cage learning: phi and its vector-Jacobian product with respect to the cage vertices ----
+
+// A dual number with N tangents.
+template <int N>
+struct DN {
+  double v;
+  double d[N];
+};
+
+template <int N>
+HD DN<N> nconst(double v) {
+  DN<N> r;
+  r.v = v;
+  for (int i = 0; i < N; ++i) r.d[i] = 0.0;
+  return r;
+}
+template <int N>
+HD DN<N> operator+(const DN<N>& p, const DN<N>& q) {
+  DN<N> r;
+  r.v = p.v + q.v;
+  for (int i = 0; i < N; ++i) r.d[i] = p.d[i] + q.d[i];
+  return r;
+}
+template <int N>
+HD DN<N> operator-(const DN<N>& p, const DN<N>& q) {
+  DN<N> r;
+  r.v = p.v - q.v;
+  for (int i = 0; i < N; ++i) r.d[i] = p.d[i] - q.d[i];
+  return r;
+}
+template <int N>
+HD DN<N> operator-(double s, const DN<N>& q) {
+  DN<N> r;
+  r.v = s - q.v;
+  for (int i = 0; i < N; ++i) r.d[i] = -q.d[i];
+  return r;
+}
+template <int N>
+HD DN<N> operator-(const DN<N>& p, double s) {
+  DN<N> r = p;
+  r.v = p.v - s;
+  return r;
+}
+template <int N>
+HD DN<N> operator*(double s, const DN<N>& q) {
+  DN<N> r;
+  r.v = s * q.v;
+  for (int i = 0; i < N; ++i) r.d[i] = s * q.d[i];
+  return r;
+}
+template <int N>
+HD DN<N> operator*(const DN<N>& p, const DN<N>& q) {
+  DN<N> r;
+  r.v = p.v * q.v;
+  for (int i = 0; i < N; ++i) r.d[i] = p.d[i] * q.v + p.v * q.d[i];
+  return r;
+}
+template <int N>
+HD DN<N> operator/(const DN<N>& p, const DN<N>& q) {
+  const double inv = 1.0 / q.v;
+  DN<N> r;
+  r.v = p.v * inv;
+  for (int i = 0; i < N; ++i) r.d[i] = (p.d[i] - r.v * q.d[i]) * inv;
+  return r;
+}
+
+HD double nval(double x) { return x; }
+HD double nconst_like(double v, double) { return v; }
+template <int N>
+HD DN<N> nconst_like(double v, const DN<N>&) {
+  return nconst<N>(v);
+}
+template <int N>
+HD double nval(const DN<N>& x) { return x.v; }
+
+// sqrt(clamp(x, min=1e-300)), sin and atan2 for plain and dual numbers (the clamp's gradient is 0
+// below its bound, as in PyTorch).
+HD double nsqrt_clamped(double x) { return sqrt(x >= kTiny ? x : kTiny); }
+template <int N>
+HD DN<N> nsqrt_clamped(const DN<N>& x) {
+  if (!(x.v >= kTiny)) return nconst<N>(sqrt(kTiny));
+  const double r = sqrt(x.v);
+  const double k = 0.5 / r;
+  DN<N> out;
+  out.v = r;
+  for (int i = 0; i < N; ++i) out.d[i] = k * x.d[i];
+  return out;
+}
+HD double nsin(double x) { return sin(x); }
+template <int N>
+HD DN<N> nsin(const DN<N>& x) {
+  const double cs = cos(x.v);
+  DN<N> r;
+  r.v = sin(x.v);
+  for (int i = 0; i < N; ++i) r.d[i] = cs * x.d[i];
+  return r;
+}
+HD double natan2(double y, double x) { return atan2(y, x); }
+template <int N>
+HD DN<N> natan2(const DN<N>& y, const DN<N>& x) {
+  const double r2 = x.v * x.v + y.v * y.v;
+  const double k = r2 > 0.0 ? 1.0 / r2 : 0.0;
+  DN<N> r;
+  r.v = atan2(y.v, x.v);
+  for (int i = 0; i < N; ++i) r.d[i] = (x.v * y.d[i] - y.v * x.d[i]) * k;
+  return r;
+}
+template <class T>
+HD T nnorm3(const T& x, const T& y, const T& z) {
+  return nsqrt_clamped(x * x + y * y + z * z);
+}
+
+// The difference v_k - x of a face's corner k, as a plain number or with tangent 3k + c.
+template <class T>
+struct Seed;
+template <>
+struct Seed<double> {
+  HD_MEMBER static double at(double value, int, int) { return value; }
+};
+template <int N>
+struct Seed<DN<N>> {
+  HD_MEMBER static DN<N> at(double value, int k, int c) {
+    DN<N> r = nconst<N>(value);
+    r.d[3 * k + c] = 1.0;
+    return r;
+  }
+};
+
+constexpr int kRegular = 0, kOnFace = 1, kNoWeight = 2;
+
+// One face's corner weights w[3] for the point p (the formula, guards and order of operations of
+// mvc_unnormalised in cagegs_ns/ops/mvc.py). Returns kRegular (w set), kOnFace (pi - h < eps) or
+// kNoWeight (the point lies in the face's plane outside it, or a denominator vanishes).
+template <class T>
+HD int face_corner_weights(const double* p, const double* verts, const int64_t* idx, T* w) {
+  T ux[3], uy[3], uz[3], dist[3];
+  for (int k = 0; k < 3; ++k) {
+    const double* v = verts + 3 * idx[k];
+    const T dx = Seed<T>::at(v[0] - p[0], k, 0);
+    const T dy = Seed<T>::at(v[1] - p[1], k, 1);
+    const T dz = Seed<T>::at(v[2] - p[2], k, 2);
+    dist[k] = nnorm3(dx, dy, dz);
+    ux[k] = dx / dist[k];
+    uy[k] = dy / dist[k];
+    uz[k] = dz / dist[k];
+  }
+  T theta[3], sin_t[3];
+  for (int k = 0; k < 3; ++k) {
+    const int a = (k + 1) % 3, b = (k + 2) % 3;
+    const T dn = nnorm3(ux[a] - ux[b], uy[a] - uy[b], uz[a] - uz[b]);
+    const T sm = nnorm3(ux[a] + ux[b], uy[a] + uy[b], uz[a] + uz[b]);
+    theta[k] = 2.0 * natan2(dn, sm);
+  }
+  const T h = 0.5 * (theta[0] + theta[1] + theta[2]);
+  if (kPi - nval(h) < kEpsFace) return kOnFace;
+  for (int k = 0; k < 3; ++k) sin_t[k] = nsin(theta[k]);
+  const double det = nval(ux[0]) * (nval(uy[1]) * nval(uz[2]) - nval(uz[1]) * nval(uy[2])) -
+                     nval(uy[0]) * (nval(ux[1]) * nval(uz[2]) - nval(uz[1]) * nval(ux[2])) +
+                     nval(uz[0]) * (nval(ux[1]) * nval(uy[2]) - nval(uy[1]) * nval(ux[2]));
+  const double sign = (det > 0.0) - (det < 0.0);
+  const T sin_h = nsin(h);
+  T q[3], s[3];
+  for (int k = 0; k < 3; ++k) {
+    const T den = sin_t[(k + 1) % 3] * sin_t[(k + 2) % 3];
+    if (fabs(nval(den)) < kEpsDegenerate) return kNoWeight;
+    q[k] = 2.0 * (sin_h * nsin(h - theta[k])) / den;
+  }
+  for (int k = 0; k < 3; ++k) {
+    const T prod = (2.0 - q[k]) * q[k];
+    if (!(nval(prod) > 0.0)) return kNoWeight;
+    s[k] = sign * nsqrt_clamped(prod);
+    if (fabs(nval(s[k])) <= kEpsDegenerate) return kNoWeight;
+  }
+  for (int k = 0; k < 3; ++k) {
+    const int kp = (k + 1) % 3, km = (k + 2) % 3;
+    const T c_p = q[kp] - 1.0, c_m = q[km] - 1.0;
+    const T num = theta[k] - c_p * theta[km] - c_m * theta[kp];
+    w[k] = num / (dist[k] * sin_t[kp] * s[km]);
+  }
+  return kRegular;
+}
+
+// Barycentric weights b[3] of the point on a face, from the sub-triangle areas (the PyTorch path's
+// face snapping).
+template <class T>
+HD void face_barycentric(const double* p, const double* verts, const int64_t* idx, T* b) {
+  T dx[3], dy[3], dz[3];
+  for (int k = 0; k < 3; ++k) {
+    const double* v = verts + 3 * idx[k];
+    dx[k] = Seed<T>::at(v[0] - p[0], k, 0);
+    dy[k] = Seed<T>::at(v[1] - p[1], k, 1);
+    dz[k] = Seed<T>::at(v[2] - p[2], k, 2);
+  }
+  T area[3];
+  for (int k = 0; k < 3; ++k) {
+    const int a = (k + 1) % 3, c = (k + 2) % 3;
+    const T cx = dy[a] * dz[c] - dz[a] * dy[c];
+    const T cy = dz[a] * dx[c] - dx[a] * dz[c];
+    const T cz = dx[a] * dy[c] - dy[a] * dx[c];
+    area[k] = nnorm3(cx, cy, cz);
+  }
+  T total = area[0] + area[1] + area[2];
+  if (!(nval(total) >= kTiny)) total = nconst_like(kTiny, total);  // clamp(min=1e-300)
+  for (int k = 0; k < 3; ++k) b[k] = area[k] / total;
+}
+
+// Forward, one point-face pair: the face's corner weights into wf[3] and its status.
+HD void pair_weights(const double* points, const double* verts, const int64_t* faces, int64_t num_f,
+                     int64_t pair, double* wf, uint8_t* status) {
+  const int64_t p = pair / num_f, f = pair % num_f;
+  double w[3] = {0.0, 0.0, 0.0};
+  const int st = face_corner_weights<double>(points + 3 * p, verts, faces + 3 * f, w);
+  for (int k = 0; k < 3; ++k) wf[3 * pair + k] = st == kRegular ? w[k] : 0.0;
+  status[pair] = (uint8_t)st;
+}
+
+// Forward, one point: the row phi [V] from the pairs' weights (in face order), the vertex and face
+// snapping, W (raw and as returned: 1 on the surface) and the row's mode: -1 regular, -2 on a
+// vertex, f >= 0 on face f (barycentric).
+HD void point_phi(const double* points, const double* verts, int64_t num_v, const int64_t* faces,
+                  int64_t num_f, int64_t p, const double* wf, const uint8_t* status, double* phi,
+                  double* wsum, double* wraw, int32_t* mode) {
+  const double* x = points + 3 * p;
+  double lo[3] = {verts[0], verts[1], verts[2]}, hi[3] = {verts[0], verts[1], verts[2]};
+  for (int64_t i = 1; i < num_v; ++i) {
+    for (int c = 0; c < 3; ++c) {
+      const double v = verts[3 * i + c];
+      lo[c] = v < lo[c] ? v : lo[c];
+      hi[c] = v > hi[c] ? v : hi[c];
+    }
+  }
+  const double ex = hi[0] - lo[0], ey = hi[1] - lo[1], ez = hi[2] - lo[2];
+  double scale = sqrt(ex * ex + ey * ey + ez * ez);
+  scale = scale > kTiny ? scale : kTiny;
+  double* row = phi + num_v * p;
+  for (int64_t i = 0; i < num_v; ++i) row[i] = 0.0;
+  int64_t on_vertex = 0;
+  for (int64_t i = 0; i < num_v; ++i) {
+    const double dx = verts[3 * i] - x[0], dy = verts[3 * i + 1] - x[1], dz = verts[3 * i + 2] - x[2];
+    const double d2 = dx * dx + dy * dy + dz * dz;
+    if (sqrt(d2 >= kTiny ? d2 : kTiny) < kEpsVertex * scale) {
+      row[i] = 1.0;
+      ++on_vertex;
+    }
+  }
+  int32_t m = -1;
+  if (on_vertex > 0) {
+    for (int64_t i = 0; i < num_v; ++i) row[i] /= (double)on_vertex;
+    m = -2;
+  } else {
+    int64_t first = -1;
+    for (int64_t f = 0; f < num_f && first < 0; ++f)
+      if (status[num_f * p + f] == kOnFace) first = f;
+    if (first >= 0) {
+      double b[3];
+      face_barycentric<double>(x, verts, faces + 3 * first, b);
+      for (int k = 0; k < 3; ++k) row[faces[3 * first + k]] = b[k];
+      m = (int32_t)first;
+    } else {
+      for (int64_t f = 0; f < num_f; ++f) {
+        const double* w = wf + 3 * (num_f * p + f);
+        for (int k = 0; k < 3; ++k) row[faces[3 * f + k]] += w[k];
+      }
+    }
+  }
+  double total = 0.0;
+  for (int64_t i = 0; i < num_v; ++i) total += row[i];
+  const double safe = fabs(total) > kTiny ? total : 1.0;
+  for (int64_t i = 0; i < num_v; ++i) row[i] /= safe;
+  wraw[p] = total;
+  wsum[p] = m == -1 ? total : 1.0;
+  mode[p] = m;
+}
+
+// Backward, one point-face pair: the face's nine vertex-coordinate gradients of <grad_phi[p], phi[p]>
+// into gpair[9] (corner k, coordinate c at 3k + c).
+HD void pair_weights_vjp(const double* points, const double* verts, int64_t num_v,
+                         const int64_t* faces, int64_t num_f, int64_t pair, const double* phi,
+                         const double* wraw, const int32_t* mode, const double* grad_phi,
+                         double* gpair) {
+  const int64_t p = pair / num_f, f = pair % num_f;
+  double* out = gpair + 9 * pair;
+  for (int i = 0; i < 9; ++i) out[i] = 0.0;
+  const int32_t m = mode[p];
+  if (m == -2 || (m >= 0 && m != f)) return;
+  const int64_t* idx = faces + 3 * f;
+  const double* g = grad_phi + num_v * p;
+  const double* row = phi + num_v * p;
+  // phi = w / W (W the raw sum where |W| > tiny, else 1): dL/dw_j = (g_j - <g, phi>) / W.
+  const bool normalised = fabs(wraw[p]) > kTiny;
+  double dot = 0.0;
+  if (normalised)
+    for (int64_t i = 0; i < num_v; ++i) dot += g[i] * row[i];
+  const double inv = normalised ? 1.0 / wraw[p] : 1.0;
+  double gw[3];
+  for (int k = 0; k < 3; ++k) gw[k] = (g[idx[k]] - dot) * inv;
+  DN<9> w[3];
+  if (m >= 0) {
+    face_barycentric<DN<9>>(points + 3 * p, verts, idx, w);
+  } else if (face_corner_weights<DN<9>>(points + 3 * p, verts, idx, w) != kRegular) {
+    return;
+  }
+  for (int k = 0; k < 3; ++k)
+    for (int i = 0; i < 9; ++i) out[i] += gw[k] * w[k].d[i];
+}
+
 }  // namespace
 
 #ifdef __CUDACC__
@@ -275,6 +590,68 @@ extern "C" int cagegs_mvc_basis_cuda(const double* points, int64_t num_p, const 
   const int64_t blocks = (num_p + threads - 1) / threads;
   mvc_basis_kernel<<<(unsigned)blocks, threads, 0, (cudaStream_t)stream>>>(
       points, num_p, verts, num_v, faces, num_f, scale, basis, wsum, flag);
+  return (int)cudaGetLastError();
+}
+
+__global__ void mvc_pairs_kernel(const double* __restrict__ points, int64_t num_pairs,
+                                 const double* __restrict__ verts, const int64_t* __restrict__ faces,
+                                 int64_t num_f, double* __restrict__ wf, uint8_t* __restrict__ status) {
+  const int64_t pair = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (pair >= num_pairs) return;
+  pair_weights(points, verts, faces, num_f, pair, wf, status);
+}
+
+__global__ void mvc_phi_kernel(const double* __restrict__ points, int64_t num_p,
+                               const double* __restrict__ verts, int64_t num_v,
+                               const int64_t* __restrict__ faces, int64_t num_f,
+                               const double* __restrict__ wf, const uint8_t* __restrict__ status,
+                               double* __restrict__ phi, double* __restrict__ wsum,
+                               double* __restrict__ wraw, int32_t* __restrict__ mode) {
+  const int64_t p = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (p >= num_p) return;
+  point_phi(points, verts, num_v, faces, num_f, p, wf, status, phi, wsum, wraw, mode);
+}
+
+__global__ void mvc_pairs_vjp_kernel(const double* __restrict__ points, int64_t num_pairs,
+                                     const double* __restrict__ verts, int64_t num_v,
+                                     const int64_t* __restrict__ faces, int64_t num_f,
+                                     const double* __restrict__ phi, const double* __restrict__ wraw,
+                                     const int32_t* __restrict__ mode,
+                                     const double* __restrict__ grad_phi, double* __restrict__ gpair) {
+  const int64_t pair = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (pair >= num_pairs) return;
+  pair_weights_vjp(points, verts, num_v, faces, num_f, pair, phi, wraw, mode, grad_phi, gpair);
+}
+
+extern "C" int cagegs_mvc_phi_cuda(const double* points, int64_t num_p, const double* verts,
+                                   int64_t num_v, const int64_t* faces, int64_t num_f, double* wf,
+                                   uint8_t* status, double* phi, double* wsum, double* wraw,
+                                   int32_t* mode, void* stream, int device) {
+  if (num_p <= 0) return 0;
+  const cudaError_t set = cudaSetDevice(device);
+  if (set != cudaSuccess) return (int)set;
+  const int threads = 128;
+  const int64_t pairs = num_p * num_f;
+  mvc_pairs_kernel<<<(unsigned)((pairs + threads - 1) / threads), threads, 0, (cudaStream_t)stream>>>(
+      points, pairs, verts, faces, num_f, wf, status);
+  mvc_phi_kernel<<<(unsigned)((num_p + threads - 1) / threads), threads, 0, (cudaStream_t)stream>>>(
+      points, num_p, verts, num_v, faces, num_f, wf, status, phi, wsum, wraw, mode);
+  return (int)cudaGetLastError();
+}
+
+extern "C" int cagegs_mvc_phi_vjp_cuda(const double* points, int64_t num_p, const double* verts,
+                                       int64_t num_v, const int64_t* faces, int64_t num_f,
+                                       const double* phi, const double* wraw, const int32_t* mode,
+                                       const double* grad_phi, double* gpair, void* stream,
+                                       int device) {
+  if (num_p <= 0) return 0;
+  const cudaError_t set = cudaSetDevice(device);
+  if (set != cudaSuccess) return (int)set;
+  const int threads = 128;
+  const int64_t pairs = num_p * num_f;
+  mvc_pairs_vjp_kernel<<<(unsigned)((pairs + threads - 1) / threads), threads, 0,
+                         (cudaStream_t)stream>>>(points, pairs, verts, num_v, faces, num_f, phi, wraw,
+                                                 mode, grad_phi, gpair);
   return (int)cudaGetLastError();
 }
 
@@ -332,6 +709,28 @@ extern "C" int cagegs_mvc_basis_cpu(const double* points, int64_t num_p, const d
       flag[i] = (uint8_t)point_basis(points + 3 * i, verts, num_v, faces, num_f, scale,
                                      basis + 4 * num_v * i, wsum + i);
     }
+  });
+}
+
+extern "C" int cagegs_mvc_phi_cpu(const double* points, int64_t num_p, const double* verts,
+                                  int64_t num_v, const int64_t* faces, int64_t num_f, double* wf,
+                                  uint8_t* status, double* phi, double* wsum, double* wraw,
+                                  int32_t* mode, int num_threads) {
+  return parallel_points(num_p, num_threads, [=](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      for (int64_t f = 0; f < num_f; ++f) pair_weights(points, verts, faces, num_f, num_f * i + f, wf, status);
+      point_phi(points, verts, num_v, faces, num_f, i, wf, status, phi, wsum, wraw, mode);
+    }
+  });
+}
+
+extern "C" int cagegs_mvc_phi_vjp_cpu(const double* points, int64_t num_p, const double* verts,
+                                      int64_t num_v, const int64_t* faces, int64_t num_f,
+                                      const double* phi, const double* wraw, const int32_t* mode,
+                                      const double* grad_phi, double* gpair, int num_threads) {
+  return parallel_points(num_p, num_threads, [=](int64_t begin, int64_t end) {
+    for (int64_t pair = begin * num_f; pair < end * num_f; ++pair)
+      pair_weights_vjp(points, verts, num_v, faces, num_f, pair, phi, wraw, mode, grad_phi, gpair);
   });
 }
 
