@@ -693,7 +693,7 @@ def test_learning_with_the_fused_coordinates_gives_the_same_cages(monkeypatch):
     monkeypatch.setattr(native, "phi", counting_phi)
     monkeypatch.setattr(learn_mod, "_use_fused_kernel", lambda cfg, device: True)
     got = learn_cages(src, tgt, cfg, progress=False)
-    assert got.fused_mvc and not ref.fused_mvc
+    assert got.fused_kernels and not ref.fused_kernels
     assert len(calls) > 30  # every unfrozen step, the pool's and the evaluation's coordinates
     assert torch.allclose(got.cage_src.verts, ref.cage_src.verts, rtol=0, atol=1e-7)
     assert torch.allclose(got.cage_dst.verts, ref.cage_dst.verts, rtol=0, atol=1e-7)

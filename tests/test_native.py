@@ -308,10 +308,11 @@ def test_basis_kernel_flags_surface_points(cpu_kernel):
 
 
 def _phi_and_vertex_grad(points, verts, faces, weights, fused: bool):
-    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+    from cagegs_ns.ops.mvc import mean_value_coordinates
+    from cagegs_ns.ops.native import fused_kernels
 
     v = verts.clone().requires_grad_(True)
-    with fused_kernel(fused):
+    with fused_kernels(fused):
         phi, wsum = mean_value_coordinates(points, v, faces)
         (grad,) = torch.autograd.grad((phi * weights).sum(), v)
     return phi.detach(), wsum, grad
@@ -363,7 +364,8 @@ def test_learning_kernel_matches_autograd_inside_on_and_outside_the_cage(device,
 
 
 def test_learning_kernel_is_deterministic_and_leaves_points_without_gradient(cpu_kernel):
-    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+    from cagegs_ns.ops.mvc import mean_value_coordinates
+    from cagegs_ns.ops.native import fused_kernels
 
     verts, faces = _lumpy_cage(1)
     pts = _points(300, seed=2, radius=0.6)
@@ -372,11 +374,11 @@ def test_learning_kernel_is_deterministic_and_leaves_points_without_gradient(cpu
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][2], runs[1][2])
     # points that need a gradient, or float32 inputs, stay on the PyTorch path (which gives it)
     p = pts.clone().requires_grad_(True)
-    with fused_kernel():
+    with fused_kernels():
         phi, _ = mean_value_coordinates(p, verts, faces)
         (gp,) = torch.autograd.grad(phi.sum(), p)
     assert gp.shape == p.shape
-    with fused_kernel():
+    with fused_kernels():
         phi32, _ = mean_value_coordinates(pts.float(), verts.float(), faces)
     assert phi32.dtype == torch.float32
 
@@ -386,12 +388,49 @@ def test_learning_kernel_under_forward_mode_ad_falls_back(cpu_kernel):
     so dual inputs stay on the PyTorch path."""
     import torch.autograd.forward_ad as fwAD
 
-    from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates
+    from cagegs_ns.ops.mvc import mean_value_coordinates
+    from cagegs_ns.ops.native import fused_kernels
 
     verts, faces = _lumpy_cage(2)
     pts = _points(50, seed=7, radius=0.5)
-    with fwAD.dual_level(), fused_kernel():
+    with fwAD.dual_level(), fused_kernels():
         dual = fwAD.make_dual(pts, torch.ones_like(pts))
         phi, _ = mean_value_coordinates(dual, verts, faces)
         tangent = fwAD.unpack_dual(phi).tangent
     assert tangent is not None and torch.isfinite(tangent).all()
+
+
+def test_patch_terms_kernel_matches_the_sync_free_losses_and_their_gradients(device, cpu_kernel, monkeypatch):
+    """Cage learning's fused patch terms: their means equal normal_loss and point_to_surface_loss
+    on the sync-free path (closed-form eigenvectors, adjugate iterations) that a CUDA-graphed step
+    takes, and so do the gradients with respect to the deformed points; also with given source
+    normals, and deterministic."""
+    from cagegs_ns.cage import losses as L
+
+    if device.type == "cuda" and not native.available(device, warn=False):
+        pytest.fail(f"CUDA is present but the CUDA kernel did not build: {native._ERRORS}")
+    monkeypatch.setattr(L, "_sync_free", lambda t: True)
+    g = torch.Generator().manual_seed(0)
+    xs = torch.randn(800, 3, generator=g, dtype=F64) * torch.tensor([1.0, 0.6, 0.04], dtype=F64)
+    xs = xs.to(device)
+    patches = L.source_patches(xs, 16)
+    mix = torch.tensor([[1.1, 0.2, 0.0], [0.1, 0.9, 0.3], [0.0, 0.1, 1.2]], dtype=F64, device=device)
+    bent = (
+        xs @ mix
+        + 0.02 * torch.sin(5 * xs[:, :1])
+        + 0.01 * torch.randn(800, 3, generator=g, dtype=F64).to(device)
+    )
+    given = torch.nn.functional.normalize(
+        patches.normals + 0.3 * torch.randn(800, 3, generator=g, dtype=F64).to(device), dim=1
+    )
+    for normals in (None, given):
+        d = bent.clone().requires_grad_(True)
+        ref = patches if normals is None else L.LocalPatches(patches.idx, normals, patches.offsets)
+        loss_n, loss_f = L.normal_loss(ref, d), L.point_to_surface_loss(patches, d)
+        grad_ref = torch.autograd.grad(0.3 * loss_n + 0.7 * loss_f, d)[0]
+        terms = [L.fused_patch_terms(patches, d, normals) for _ in range(2)]
+        (n, f) = terms[0]
+        assert torch.allclose(n.mean(), loss_n, rtol=1e-12) and torch.allclose(f.mean(), loss_f, rtol=1e-12)
+        grads = [torch.autograd.grad(0.3 * a.mean() + 0.7 * b.mean(), d)[0] for a, b in terms]
+        assert (grads[0] - grad_ref).abs().max() < 1e-11 * grad_ref.abs().max()
+        assert torch.equal(grads[0], grads[1])

@@ -20,7 +20,8 @@ from cagegs_ns.cage import losses as L
 from cagegs_ns.cage.network import CageNetwork
 from cagegs_ns.cage.template import fit_template, resolve_template
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
-from cagegs_ns.ops.mvc import fused_kernel, mean_value_coordinates, mean_value_coordinates_chunked
+from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
+from cagegs_ns.ops.native import fused_kernels
 from cagegs_ns.threads import adapt_threads
 from cagegs_ns.types import Cage
 
@@ -89,10 +90,11 @@ class CageLearnConfig:
     cuda_graph: bool = True
     """On CUDA, capture each stage's training step once as a CUDA graph and replay it (a capture
     that fails falls back to eager steps with one warning)."""
-    fused_mvc: bool = True
-    """On CUDA, compute the source cage's mean value coordinates and their gradient with the fused
-    kernel of :mod:`cagegs_ns.ops.native` (built with nvcc on first use; without nvcc, PyTorch with
-    one warning). The same values as PyTorch's formula, in a few launches instead of hundreds."""
+    fused_kernels: bool = True
+    """On CUDA, compute the source cage's mean value coordinates and the normal and point-to-surface
+    terms, with their gradients, by the fused kernels of :mod:`cagegs_ns.ops.native` (built with
+    nvcc on first use; without nvcc, PyTorch with one warning): the same formulas in a few launches
+    instead of hundreds, which is most of a CUDA step's time."""
 
 
 @dataclass
@@ -117,7 +119,7 @@ class LearnedCages:
         outside_fraction: fraction of the evaluation source samples outside C_s (W <= 0).
         config: the settings used, as a dict (with ``seed`` and ``keep_target_scale``).
         cuda_graph: True when training steps were replayed from CUDA graphs and no capture failed.
-        fused_mvc: True when the source cage's coordinates came from the fused kernel.
+        fused_kernels: True when the fused kernels of :mod:`cagegs_ns.ops.native` ran.
     """
 
     cage_src: Cage
@@ -133,7 +135,7 @@ class LearnedCages:
     outside_fraction: float
     config: dict = field(default_factory=dict)
     cuda_graph: bool = False
-    fused_mvc: bool = False
+    fused_kernels: bool = False
 
     def normalised_cages(self) -> tuple[Cage, Cage]:
         """Both cages in the learning frame of the source."""
@@ -629,16 +631,16 @@ def learn_cages(
     laps.lap("setup.inputs")
     fused = _use_fused_kernel(cfg, device)
     laps.lap("setup.kernel")
-    with fused_kernel(fused):
+    with fused_kernels(fused):
         return _learn(cfg, t0, laps, phases, src, tgt, s_center, s_scale, t_center, t_scale,
                       source_normals, progress, seed, keep_target_scale, fused)  # fmt: skip
 
 
 def _use_fused_kernel(cfg: CageLearnConfig, device: torch.device) -> bool:
-    """Whether cage learning takes the source cage's mean value coordinates from the fused kernel
-    (:func:`cagegs_ns.ops.mvc.fused_kernel`): on CUDA, unless ``cfg.fused_mvc`` is off or the
-    kernel cannot be built (then PyTorch, with one warning that says why)."""
-    if device.type != "cuda" or not cfg.fused_mvc:
+    """Whether cage learning runs the fused kernels (:func:`cagegs_ns.ops.native.fused_kernels`):
+    on CUDA, unless ``cfg.fused_kernels`` is off or the kernels cannot be built (then PyTorch, with
+    one warning that says why)."""
+    if device.type != "cuda" or not cfg.fused_kernels:
         return False
     from cagegs_ns.ops import native
 
@@ -823,5 +825,5 @@ def _learn(
         target_scale=t_scale,
         outside_fraction=outside if math.isfinite(outside) else 1.0,
         config=cfg_dict,
-        fused_mvc=fused,
+        fused_kernels=fused,
     )

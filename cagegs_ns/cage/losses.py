@@ -303,6 +303,53 @@ def point_to_surface_loss(patches: LocalPatches, deformed: Tensor, bend_weight: 
     return (d_src - d_def).square().mean() + bend_weight * torch.relu(d_def - d_src).square().mean()
 
 
+class _FusedPatchTerms(torch.autograd.Function):
+    """Per-point normal and point-to-surface terms by the kernel; gradient to the deformed points."""
+
+    @staticmethod
+    def forward(ctx, deformed: Tensor, idx: Tensor, normals: Tensor, offsets: Tensor, bend: float):
+        from cagegs_ns.ops import native
+
+        normal, p2f, tangents = native.patch_terms(deformed, idx, normals, offsets, bend)
+        ctx.save_for_backward(idx, tangents)
+        return normal, p2f
+
+    @staticmethod
+    def backward(ctx, g_normal: Tensor | None, g_p2f: Tensor | None):
+        idx, tangents = ctx.saved_tensors
+        num = idx.shape[0]
+        g = torch.zeros(num, 2, dtype=tangents.dtype, device=tangents.device)
+        if g_normal is not None:
+            g[:, 0] = g_normal
+        if g_p2f is not None:
+            g[:, 1] = g_p2f
+        per_slot = (tangents * g[:, None, None, :]).sum(-1)  # [P, k + 1, 3]
+        slots = torch.cat([idx, torch.arange(num, device=idx.device)[:, None]], 1)
+        grad = torch.zeros(num, 3, dtype=tangents.dtype, device=tangents.device)
+        # index_put_ with accumulate sorts the indices: a deterministic sum, as autograd's own
+        grad.index_put_((slots.reshape(-1),), per_slot.reshape(-1, 3), accumulate=True)
+        return grad, None, None, None, None
+
+
+def fused_patch_terms(
+    patches: LocalPatches, deformed: Tensor, normals: Tensor | None = None, bend_weight: float = 5.0
+) -> tuple[Tensor, Tensor]:
+    """The per-point terms of :func:`normal_loss` and :func:`point_to_surface_loss` (their means are
+    the losses) by one fused kernel of :mod:`cagegs_ns.ops.native`, on the sync-free path's
+    formulas (closed-form eigenvector, two adjugate inverse-iteration steps): one launch forward and
+    a few backward for what autograd runs as about 350 small kernels. ``normals`` replaces the
+    source patches' normals (as :func:`normal_loss`'s caller may); the kernel must be available
+    (:func:`cagegs_ns.ops.native.available`).
+
+    Returns:
+        normal [P] (``1 - |cos|``) and p2f [P], differentiable with respect to ``deformed``.
+    """
+    ref = patches.normals if normals is None else normals
+    return _FusedPatchTerms.apply(
+        deformed.to(torch.float64), patches.idx, ref.to(torch.float64), patches.offsets, float(bend_weight)
+    )
+
+
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 

@@ -7,7 +7,8 @@ Conventions:
 
 All maths runs in float64. Every function here is written without in-place updates and with
 guarded denominators, so reverse-mode (cage learning) and forward-mode AD (exact Jacobians) both
-flow through it. Within :func:`fused_kernel` (cage learning), float64 coordinates with respect to
+flow through it. Within :func:`cagegs_ns.ops.native.fused_kernels` (cage learning), float64
+coordinates with respect to
 a cage whose vertices are the variables come from the fused kernel of
 :mod:`cagegs_ns.ops.native` instead: the same formula, snapping and values, with the gradient
 with respect to the vertices in one pass.
@@ -15,10 +16,8 @@ with respect to the vertices in one pass.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Iterator
-from contextvars import ContextVar
 
 import torch
 from torch import Tensor
@@ -163,26 +162,12 @@ def mvc_unnormalised(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tens
     return w, on_vertex | on_face
 
 
-_FUSED: ContextVar[bool] = ContextVar("cagegs_fused_mvc", default=False)
-
-
-@contextlib.contextmanager
-def fused_kernel(enabled: bool = True) -> Iterator[None]:
-    """Within the block, :func:`mean_value_coordinates` of float64 points that need no gradient
-    (the cage's vertices may) runs the fused kernel (:func:`cagegs_ns.ops.native.phi`, its
-    backward :func:`~cagegs_ns.ops.native.phi_vjp`): two launches forward and a few backward
-    where PyTorch's autograd runs about 660 small kernels for a learning step's 1024 points
-    (kernel launches bound a CUDA-graphed step). The caller checks that the kernel is available
-    (:func:`cagegs_ns.ops.native.available`) before entering; ``wsum`` is then not differentiable."""
-    token = _FUSED.set(enabled)
-    try:
-        yield
-    finally:
-        _FUSED.reset(token)
-
-
 def _use_fused(points: Tensor, verts: Tensor) -> bool:
-    if not _FUSED.get() or points.requires_grad or points.device != verts.device:
+    """Within :func:`cagegs_ns.ops.native.fused_kernels`: float64 points without gradient (the
+    cage's vertices may have one) take the fused kernel (``wsum`` is then not differentiable)."""
+    from cagegs_ns.ops.native import fused_kernels_on
+
+    if not fused_kernels_on() or points.requires_grad or points.device != verts.device:
         return False
     if points.dtype != torch.float64 or verts.dtype != torch.float64:
         return False

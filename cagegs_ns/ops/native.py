@@ -20,6 +20,7 @@ failed build falls back to PyTorch with one warning that says why.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -28,6 +29,8 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Iterator
+from contextvars import ContextVar
 from pathlib import Path
 
 import torch
@@ -97,6 +100,43 @@ _PHI_VJP_ARGTYPES = [
     ctypes.c_void_p,  # grad_phi
     ctypes.c_void_p,  # gpair (out [P, F, 9])
 ]
+
+
+_PATCH_ARGTYPES = [
+    ctypes.c_void_p,  # deformed
+    ctypes.c_int64,  # num_p
+    ctypes.c_void_p,  # idx
+    ctypes.c_int64,  # k
+    ctypes.c_void_p,  # normals
+    ctypes.c_void_p,  # offsets
+    ctypes.c_double,  # bend
+    ctypes.c_void_p,  # normal_out
+    ctypes.c_void_p,  # p2f_out
+    ctypes.c_void_p,  # tangents
+]
+
+
+_FUSED: ContextVar[bool] = ContextVar("cagegs_fused_kernels", default=False)
+
+
+@contextlib.contextmanager
+def fused_kernels(enabled: bool = True) -> Iterator[None]:
+    """Within the block, cage learning's hot spots run this library's fused kernels instead of
+    PyTorch's autograd, which launches hundreds of small kernels for each (kernel launches bound
+    a CUDA-graphed learning step): :func:`cagegs_ns.ops.mvc.mean_value_coordinates` of float64
+    points without gradient (:func:`phi`, :func:`phi_vjp`) and the patch terms of cage learning's
+    normal and point-to-surface losses (:func:`patch_terms`). The caller checks :func:`available`
+    before entering."""
+    token = _FUSED.set(enabled)
+    try:
+        yield
+    finally:
+        _FUSED.reset(token)
+
+
+def fused_kernels_on() -> bool:
+    """Whether :func:`fused_kernels` is on here."""
+    return _FUSED.get()
 
 
 class NativeBuildError(RuntimeError):
@@ -207,9 +247,10 @@ def _build(key: str) -> ctypes.CDLL:
         ("basis", _BASIS_ARGTYPES),
         ("phi", _PHI_ARGTYPES),
         ("phi_vjp", _PHI_VJP_ARGTYPES),
+        ("patch_terms", _PATCH_ARGTYPES),
     )
     for name, argtypes in entry_points:
-        fn = getattr(lib, f"cagegs_mvc_{name}_{suffix}")
+        fn = getattr(lib, _symbol(name, suffix))
         fn.argtypes = argtypes + tail
         fn.restype = ctypes.c_int
     return lib
@@ -270,16 +311,21 @@ def use_kernel(backend: str, device: torch.device | str) -> bool:
     return backend == "auto" and available(device)
 
 
+def _symbol(name: str, suffix: str) -> str:
+    """The C name of entry point ``name`` for ``suffix`` (``cpu`` or ``cuda``)."""
+    return f"cagegs_{name}_{suffix}" if name == "patch_terms" else f"cagegs_mvc_{name}_{suffix}"
+
+
 def _launch(lib: ctypes.CDLL, name: str, args: list, device: torch.device) -> None:
-    """Calls entry point ``cagegs_mvc_<name>_<cpu|cuda>`` (on CUDA on the current stream)."""
+    """Calls entry point ``name`` (on CUDA on the current stream)."""
     if device.type == "cuda":
         with torch.cuda.device(device):
             stream = torch.cuda.current_stream(device).cuda_stream
-            code = getattr(lib, f"cagegs_mvc_{name}_cuda")(*args, ctypes.c_void_p(stream), device.index or 0)
+            code = getattr(lib, _symbol(name, "cuda"))(*args, ctypes.c_void_p(stream), device.index or 0)
         if code != 0:
-            raise RuntimeError(f"fused MVC-{name} kernel launch failed (cudaError {code})")
-    elif getattr(lib, f"cagegs_mvc_{name}_cpu")(*args, torch.get_num_threads()) != 0:
-        raise RuntimeError(f"fused MVC-{name} kernel could not start its threads")
+            raise RuntimeError(f"fused {name} kernel launch failed (cudaError {code})")
+    elif getattr(lib, _symbol(name, "cpu"))(*args, torch.get_num_threads()) != 0:
+        raise RuntimeError(f"fused {name} kernel could not start its threads")
 
 
 def map_and_jacobian(
@@ -403,3 +449,41 @@ def phi_vjp(
     per_corner = gpair.sum(0).reshape(num_f * 3, 3)  # [(face, corner), xyz]
     incidence = fc.reshape(-1)[:, None] == torch.arange(num_v, device=device)[None, :]
     return incidence.to(torch.float64).T @ per_corner
+
+
+def patch_terms(
+    deformed: Tensor, idx: Tensor, normals: Tensor, offsets: Tensor, bend_weight: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Cage learning's per-point patch terms by the kernel, with their gradients.
+
+    For every point p: ``normal[p] = 1 - |cos|`` between the PCA normal of its deformed patch
+    (``deformed[idx[p]]``, refined by two inverse-iteration steps as
+    :func:`cagegs_ns.cage.losses.normal_loss` does on CUDA) and ``normals[p]``, and
+    ``p2f[p] = (|o| - d)^2 + bend_weight * relu(d - |o|)^2`` with d the distance of
+    ``deformed[p]`` to its deformed patch's PCA plane and o = ``offsets[p]``
+    (:func:`cagegs_ns.cage.losses.point_to_surface_loss` before its mean).
+
+    Args:
+        deformed: [P, 3] float64 deformed samples; idx: [P, k] int64 patch indices;
+        normals: [P, 3] float64 source normals; offsets: [P] float64 source plane offsets.
+
+    Returns:
+        normal [P], p2f [P] and tangents [P, k + 1, 3, 2]: the gradient of each point's two
+        terms with respect to its k neighbours (slots 0..k-1) and to the point itself (slot k).
+    """
+    device = deformed.device
+    lib = load(device)
+    d = deformed.detach().to(torch.float64).contiguous()
+    ix = idx.detach().to(device=device, dtype=torch.int64).contiguous()
+    nr = normals.detach().to(device=device, dtype=torch.float64).contiguous()
+    off = offsets.detach().to(device=device, dtype=torch.float64).contiguous()
+    num, k = ix.shape
+    normal = torch.empty(num, dtype=torch.float64, device=device)
+    p2f = torch.empty(num, dtype=torch.float64, device=device)
+    tangents = torch.empty(num, k + 1, 3, 2, dtype=torch.float64, device=device)
+    args = [
+        d.data_ptr(), num, ix.data_ptr(), k, nr.data_ptr(), off.data_ptr(), float(bend_weight),
+        normal.data_ptr(), p2f.data_ptr(), tangents.data_ptr(),
+    ]  # fmt: skip
+    _launch(lib, "patch_terms", args, device)
+    return normal, p2f, tangents

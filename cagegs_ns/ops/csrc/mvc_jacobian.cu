@@ -28,6 +28,11 @@
 // per-point pass (forward) or PyTorch's sum (backward) reduces in a fixed order, so results are
 // deterministic. The derivative is forward-mode with nine tangents, the coordinates of the face's
 // three vertices; d(v - x)/dv = I.
+//
+// A last pair computes cage learning's two patch terms per point (cagegs_ns/cage/losses.py: the
+// normal term 1 - |cos| between the deformed patch's PCA normal, refined by two differentiable
+// inverse-iteration steps, and the source normal; the point-to-surface term) with their gradients
+// with respect to the patch's k deformed neighbours and the point itself.
 
 #include <math.h>
 #include <stdint.h>
@@ -538,6 +543,189 @@ HD void pair_weights_vjp(const double* points, const double* verts, int64_t num_
     for (int i = 0; i < 9; ++i) out[i] += gw[k] * w[k].d[i];
 }
 
+// ---- cage learning: the patch terms (normal and point-to-surface) of one deformed point ----
+
+constexpr double kDblTiny = 2.2250738585072014e-308;  // torch.finfo(float64).tiny
+constexpr double kDblEps = 2.220446049250313e-16;     // torch.finfo(float64).eps
+
+HD void cross3(const double* a, const double* b, double* c) {
+  c[0] = a[1] * b[2] - a[2] * b[1];
+  c[1] = a[2] * b[0] - a[0] * b[2];
+  c[2] = a[0] * b[1] - a[1] * b[0];
+}
+HD double norm3v(const double* a) { return sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]); }
+
+// Unit eigenvector of the smallest eigenvalue of the symmetric matrix (a00, a11, a22, a01, a02,
+// a12): smallest_eigenvector_closed_form of cagegs_ns/cage/losses.py, branch for branch.
+HD void smallest_eigenvector3(const double* m, double* out) {
+  const double a00 = m[0], a11 = m[1], a22 = m[2], a01 = m[3], a02 = m[4], a12 = m[5];
+  const double q = (a00 + a11 + a22) / 3.0;
+  const double b00 = a00 - q, b11 = a11 - q, b22 = a22 - q;
+  const double off = a01 * a01 + a02 * a02 + a12 * a12;
+  double pp = (b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * off) / 6.0;
+  const double p = sqrt(pp > 0.0 ? pp : 0.0);
+  const double p_safe = p > kDblTiny ? p : kDblTiny;
+  const double det_b = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) +
+                       a02 * (a01 * a12 - b11 * a02);
+  double r = det_b / (2.0 * pow(p_safe, 3.0));
+  r = r < -1.0 ? -1.0 : (r > 1.0 ? 1.0 : r);
+  const double phi = acos(r) / 3.0;
+  const double lam = q + 2.0 * p * cos(phi + 2.0 * kPi / 3.0);
+  const double rows[3][3] = {{a00 - lam, a01, a02}, {a01, a11 - lam, a12}, {a02, a12, a22 - lam}};
+  double crosses[3][3];
+  cross3(rows[0], rows[1], crosses[0]);
+  cross3(rows[0], rows[2], crosses[1]);
+  cross3(rows[1], rows[2], crosses[2]);
+  int best = 0;
+  double cn[3];
+  for (int i = 0; i < 3; ++i) cn[i] = norm3v(crosses[i]);
+  for (int i = 1; i < 3; ++i)
+    if (cn[i] > cn[best]) best = i;
+  double vec[3] = {crosses[best][0], crosses[best][1], crosses[best][2]};
+  double vec_norm = cn[best];
+  double rn[3];
+  for (int i = 0; i < 3; ++i) rn[i] = norm3v(rows[i]);
+  int bi = 0;
+  for (int i = 1; i < 3; ++i)
+    if (rn[i] > rn[bi]) bi = i;
+  const double* big = rows[bi];
+  const double big_norm = rn[bi];
+  int ai = 0;
+  for (int i = 1; i < 3; ++i)
+    if (fabs(big[i]) < fabs(big[ai])) ai = i;
+  double axis[3] = {0.0, 0.0, 0.0};
+  axis[ai] = 1.0;
+  double ortho[3];
+  cross3(big, axis, ortho);
+  double scale = p * p;
+  scale = scale > kDblTiny ? scale : kDblTiny;
+  if (!(vec_norm > 1e3 * kDblEps * scale)) {
+    for (int i = 0; i < 3; ++i) vec[i] = ortho[i];
+    vec_norm = norm3v(ortho);
+  }
+  const bool ok = (vec_norm > kDblTiny) && (big_norm > kDblEps * (fabs(q) + p) + kDblTiny);
+  const double div = vec_norm > kDblTiny ? vec_norm : kDblTiny;
+  for (int i = 0; i < 3; ++i) out[i] = ok ? vec[i] / div : (i == 0 ? 1.0 : 0.0);
+}
+
+// n / clamp(|n|, 1e-300) for a dual 3-vector (the norm's gradient is 0 where n = 0).
+template <int N>
+HD void normalise3(DN<N>* n) {
+  const double s = n[0].v * n[0].v + n[1].v * n[1].v + n[2].v * n[2].v;
+  const double r = sqrt(s);
+  DN<N> len;
+  if (r >= 1e-300) {
+    len.v = r;
+    for (int i = 0; i < N; ++i) len.d[i] = (n[0].v * n[0].d[i] + n[1].v * n[1].d[i] + n[2].v * n[2].d[i]) / r;
+  } else {
+    len = nconst<N>(1e-300);
+  }
+  for (int c = 0; c < 3; ++c) n[c] = n[c] / len;
+}
+
+// One point p: its patch's deformed positions y_j = deformed[idx[p, j]] (j < k) and x = deformed[p].
+// Writes normal_p = 1 - |cos(n_def, normals[p])|, p2f_p = (|o_p| - d)^2 + bend * relu(d - |o_p|)^2
+// with d = |(x - centre) . n0| (o_p = offsets[p]), and their gradients tangents[p, slot, c, term]
+// (slots 0..k-1 the neighbours, slot k the point; term 0 normal, 1 point-to-surface).
+HD void point_patch_terms(const double* deformed, const int64_t* idx, int64_t k, const double* normals,
+                          const double* offsets, double bend, int64_t p, double* normal_out,
+                          double* p2f_out, double* tangents) {
+  const int64_t* nb = idx + k * p;
+  double c[3] = {0.0, 0.0, 0.0};
+  for (int64_t j = 0; j < k; ++j)
+    for (int a = 0; a < 3; ++a) c[a] += deformed[3 * nb[j] + a];
+  for (int a = 0; a < 3; ++a) c[a] /= (double)k;
+  // covariance, upper triangle: C00, C11, C22, C01, C02, C12
+  double C[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+  for (int64_t j = 0; j < k; ++j) {
+    const double z0 = deformed[3 * nb[j]] - c[0], z1 = deformed[3 * nb[j] + 1] - c[1],
+                 z2 = deformed[3 * nb[j] + 2] - c[2];
+    C[0] += z0 * z0;
+    C[1] += z1 * z1;
+    C[2] += z2 * z2;
+    C[3] += z0 * z1;
+    C[4] += z0 * z2;
+    C[5] += z1 * z2;
+  }
+  for (int e = 0; e < 6; ++e) C[e] /= (double)k;
+  double n0[3];
+  smallest_eigenvector3(C, n0);
+
+  // Normal term: two inverse-iteration steps n <- adj(reg) n / |.| from n0, reg = C + (1e-9 tr C
+  // + 1e-30) I, forward-differentiated with respect to the six entries of C.
+  DN<6> m[6];
+  for (int e = 0; e < 6; ++e) {
+    m[e] = nconst<6>(C[e]);
+    m[e].d[e] = 1.0;
+  }
+  const DN<6> shift = 1e-9 * (m[0] + m[1] + m[2]);
+  const DN<6> r00 = m[0] + shift + nconst<6>(1e-30), r11 = m[1] + shift + nconst<6>(1e-30),
+              r22 = m[2] + shift + nconst<6>(1e-30);
+  const DN<6> r01 = m[3], r02 = m[4], r12 = m[5];
+  const DN<6> c00 = r11 * r22 - r12 * r12, c01 = r02 * r12 - r01 * r22, c02 = r01 * r12 - r02 * r11;
+  const DN<6> c11 = r00 * r22 - r02 * r02, c12 = r01 * r02 - r00 * r12, c22 = r00 * r11 - r01 * r01;
+  DN<6> n[3] = {nconst<6>(n0[0]), nconst<6>(n0[1]), nconst<6>(n0[2])};
+  for (int it = 0; it < 2; ++it) {
+    const DN<6> v0 = c00 * n[0] + c01 * n[1] + c02 * n[2];
+    const DN<6> v1 = c01 * n[0] + c11 * n[1] + c12 * n[2];
+    const DN<6> v2 = c02 * n[0] + c12 * n[1] + c22 * n[2];
+    n[0] = v0;
+    n[1] = v1;
+    n[2] = v2;
+    normalise3<6>(n);
+  }
+  const double* s = normals + 3 * p;
+  const DN<6> cs = s[0] * n[0] + s[1] * n[1] + s[2] * n[2];
+  const double sgn = (cs.v > 0.0) - (cs.v < 0.0);
+  *normal_out = 1.0 - fabs(cs.v);
+  // G: d normal / d C (upper entries), S = G + G^T: d normal / d z_j = S z_j / k
+  double S[3][3];
+  S[0][0] = -2.0 * sgn * cs.d[0];
+  S[1][1] = -2.0 * sgn * cs.d[1];
+  S[2][2] = -2.0 * sgn * cs.d[2];
+  S[0][1] = S[1][0] = -sgn * cs.d[3];
+  S[0][2] = S[2][0] = -sgn * cs.d[4];
+  S[1][2] = S[2][1] = -sgn * cs.d[5];
+
+  // Point-to-surface term, n0 held fixed.
+  const double* x = deformed + 3 * p;
+  const double e = (x[0] - c[0]) * n0[0] + (x[1] - c[1]) * n0[1] + (x[2] - c[2]) * n0[2];
+  const double d = fabs(e);
+  const double d_src = fabs(offsets[p]);
+  const double over = d - d_src;
+  *p2f_out = (d_src - d) * (d_src - d) + bend * (over > 0.0 ? over * over : 0.0);
+  const double dd = -2.0 * (d_src - d) + 2.0 * bend * (over > 0.0 ? over : 0.0);
+  const double se = (e > 0.0) - (e < 0.0);
+  const double gx[3] = {dd * se * n0[0], dd * se * n0[1], dd * se * n0[2]};
+
+  // Neighbours: normal through z_j = y_j - centre (and the centre), p2f through the centre.
+  double gz[64][3];
+  double gz_sum[3] = {0.0, 0.0, 0.0};
+  double* t = tangents + 6 * (k + 1) * p;
+  for (int64_t j0 = 0; j0 < k; j0 += 64) {
+    const int64_t j1 = j0 + 64 < k ? j0 + 64 : k;
+    for (int64_t j = j0; j < j1; ++j) {
+      const double z[3] = {deformed[3 * nb[j]] - c[0], deformed[3 * nb[j] + 1] - c[1],
+                           deformed[3 * nb[j] + 2] - c[2]};
+      for (int a = 0; a < 3; ++a) {
+        gz[j - j0][a] = (S[a][0] * z[0] + S[a][1] * z[1] + S[a][2] * z[2]) / (double)k;
+        gz_sum[a] += gz[j - j0][a];
+      }
+    }
+    for (int64_t j = j0; j < j1; ++j)
+      for (int a = 0; a < 3; ++a) t[6 * j + 2 * a] = gz[j - j0][a];
+  }
+  for (int64_t j = 0; j < k; ++j)
+    for (int a = 0; a < 3; ++a) {
+      t[6 * j + 2 * a] -= gz_sum[a] / (double)k;
+      t[6 * j + 2 * a + 1] = -gx[a] / (double)k;
+    }
+  for (int a = 0; a < 3; ++a) {
+    t[6 * k + 2 * a] = 0.0;
+    t[6 * k + 2 * a + 1] = gx[a];
+  }
+}
+
 }  // namespace
 
 #ifdef __CUDACC__
@@ -655,6 +843,29 @@ extern "C" int cagegs_mvc_phi_vjp_cuda(const double* points, int64_t num_p, cons
   return (int)cudaGetLastError();
 }
 
+__global__ void patch_terms_kernel(const double* __restrict__ deformed, int64_t num_p,
+                                   const int64_t* __restrict__ idx, int64_t k,
+                                   const double* __restrict__ normals, const double* __restrict__ offsets,
+                                   double bend, double* __restrict__ normal_out,
+                                   double* __restrict__ p2f_out, double* __restrict__ tangents) {
+  const int64_t p = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (p >= num_p) return;
+  point_patch_terms(deformed, idx, k, normals, offsets, bend, p, normal_out + p, p2f_out + p, tangents);
+}
+
+extern "C" int cagegs_patch_terms_cuda(const double* deformed, int64_t num_p, const int64_t* idx,
+                                       int64_t k, const double* normals, const double* offsets,
+                                       double bend, double* normal_out, double* p2f_out,
+                                       double* tangents, void* stream, int device) {
+  if (num_p <= 0) return 0;
+  const cudaError_t set = cudaSetDevice(device);
+  if (set != cudaSuccess) return (int)set;
+  const int threads = 64;
+  patch_terms_kernel<<<(unsigned)((num_p + threads - 1) / threads), threads, 0, (cudaStream_t)stream>>>(
+      deformed, num_p, idx, k, normals, offsets, bend, normal_out, p2f_out, tangents);
+  return (int)cudaGetLastError();
+}
+
 #else
 
 #include <thread>
@@ -731,6 +942,16 @@ extern "C" int cagegs_mvc_phi_vjp_cpu(const double* points, int64_t num_p, const
   return parallel_points(num_p, num_threads, [=](int64_t begin, int64_t end) {
     for (int64_t pair = begin * num_f; pair < end * num_f; ++pair)
       pair_weights_vjp(points, verts, num_v, faces, num_f, pair, phi, wraw, mode, grad_phi, gpair);
+  });
+}
+
+extern "C" int cagegs_patch_terms_cpu(const double* deformed, int64_t num_p, const int64_t* idx,
+                                      int64_t k, const double* normals, const double* offsets,
+                                      double bend, double* normal_out, double* p2f_out,
+                                      double* tangents, int num_threads) {
+  return parallel_points(num_p, num_threads, [=](int64_t begin, int64_t end) {
+    for (int64_t p = begin; p < end; ++p)
+      point_patch_terms(deformed, idx, k, normals, offsets, bend, p, normal_out + p, p2f_out + p, tangents);
   });
 }
 
