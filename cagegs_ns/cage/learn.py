@@ -516,33 +516,40 @@ class _GraphAdam(_CpuAdam):
 
     @torch.no_grad()
     def step(self) -> None:
+        """One update of every parameter with a gradient, all groups in one multi-tensor pass (each
+        parameter's learning rate its group's device tensor): per element the same operations as
+        torch's per-group passes, in a quarter of the launches for the network's four groups."""
         beta1, beta2 = self.betas
+        params, lrs = [], []
         for group in self.param_groups:
-            params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            states = [self.state[p] for p in params]
-            grads = [p.grad for p in params]
-            exp_avgs = [s["exp_avg"] for s in states]
-            exp_avg_sqs = [s["exp_avg_sq"] for s in states]
-            steps = [s["step"] for s in states]
-            torch._foreach_add_(steps, 1)
-            torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-            torch._foreach_mul_(exp_avg_sqs, beta2)
-            torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
-            bias_correction1 = torch._foreach_pow(beta1, steps)
-            bias_correction2 = torch._foreach_pow(beta2, steps)
-            torch._foreach_sub_(bias_correction1, 1)
-            torch._foreach_sub_(bias_correction2, 1)
-            torch._foreach_neg_(bias_correction2)
-            torch._foreach_div_(bias_correction1, group["lr"])
-            torch._foreach_reciprocal_(bias_correction1)  # -lr / (1 - beta1^t)
-            torch._foreach_sqrt_(bias_correction2)
-            denom = torch._foreach_sqrt(exp_avg_sqs)
-            torch._foreach_div_(denom, bias_correction2)
-            torch._foreach_add_(denom, self.eps)
-            torch._foreach_div_(denom, bias_correction1)
-            torch._foreach_addcdiv_(params, exp_avgs, denom)
+            for p in group["params"]:
+                if p.grad is not None:
+                    params.append(p)
+                    lrs.append(group["lr"])
+        if not params:
+            return
+        states = [self.state[p] for p in params]
+        grads = [p.grad for p in params]
+        exp_avgs = [s["exp_avg"] for s in states]
+        exp_avg_sqs = [s["exp_avg_sq"] for s in states]
+        steps = [s["step"] for s in states]
+        torch._foreach_add_(steps, 1)
+        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+        torch._foreach_mul_(exp_avg_sqs, beta2)
+        torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
+        bias_correction1 = torch._foreach_pow(beta1, steps)
+        bias_correction2 = torch._foreach_pow(beta2, steps)
+        torch._foreach_sub_(bias_correction1, 1)
+        torch._foreach_sub_(bias_correction2, 1)
+        torch._foreach_neg_(bias_correction2)
+        torch._foreach_div_(bias_correction1, lrs)
+        torch._foreach_reciprocal_(bias_correction1)  # -lr / (1 - beta1^t)
+        torch._foreach_sqrt_(bias_correction2)
+        denom = torch._foreach_sqrt(exp_avg_sqs)
+        torch._foreach_div_(denom, bias_correction2)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_div_(denom, bias_correction1)
+        torch._foreach_addcdiv_(params, exp_avgs, denom)
 
 
 def _adam_state(p: Tensor, device: torch.device) -> dict[str, Tensor]:
