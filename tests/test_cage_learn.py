@@ -664,3 +664,132 @@ def test_rate_schedule_reaches_every_step(device):
     assert full.cuda_graph == (device.type == "cuda")
     assert len(set(totals[10:21])) > 1 and len(set(totals[21:30])) == 1  # network stage: 21 = 0.7 * 30
     assert len(set(totals[30:44])) > 1 and len(set(totals[44:50])) == 1  # refinement: 14 = 0.7 * 20
+
+
+def _step_sets(num_sets: int, size: int, seed: int = 4) -> torch.Tensor:
+    """[S, P, 3] batches of one pool, as a stage draws them (with duplicate points, which tie)."""
+    pool = _chair_points(3 * size, seed=seed)
+    pool[1::97] = pool[::97][: pool[1::97].shape[0]]  # exact duplicates: tied distances
+    g = torch.Generator().manual_seed(seed)
+    return torch.stack([pool[torch.randperm(pool.shape[0], generator=g)[:size]] for _ in range(num_sets)])
+
+
+def _assert_same_patches(batched: L.LocalPatches, sets: torch.Tensor, k: int) -> None:
+    assert batched.idx.shape == (*sets.shape[:2], min(k, sets.shape[1]))
+    for s in range(sets.shape[0]):
+        ref = L.source_patches(sets[s], k)
+        assert torch.equal(batched.idx[s], ref.idx), s
+        assert (batched.normals[s] - ref.normals).abs().max() <= 1e-12
+        assert (batched.offsets[s] - ref.offsets).abs().max() <= 1e-14
+
+
+@pytest.mark.parametrize("search", ["kd_tree", "exhaustive"])
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_batched_source_patches_equal_the_per_step_ones(monkeypatch, search, sync_free):
+    """Every set's patches (neighbours, normals, offsets) are those of a per-set
+    `source_patches`, through the CPU's k-d tree and its exhaustive search, with the solver's and
+    the closed-form eigenvectors, also when the sets are split over several chunks."""
+    import cagegs_ns.ops.chamfer as chamfer_mod
+
+    if search == "exhaustive":
+        monkeypatch.setattr(chamfer_mod, "KD_TREE_MIN_PAIRS", float("inf"))
+    if sync_free:
+        monkeypatch.setattr(L, "_sync_free", lambda t: True)
+    sets = _step_sets(5, 300)
+    whole = L.batched_source_patches(sets, 16)
+    _assert_same_patches(whole, sets, 16)
+    chunked = L.batched_source_patches(sets, 16, chunk_elements=2 * 300 * 300)  # chunks of 2 sets
+    for a, b in zip(
+        (chunked.idx, chunked.normals, chunked.offsets),
+        (whole.idx, whole.normals, whole.offsets),
+        strict=True,
+    ):
+        assert torch.equal(a, b)
+    small = L.batched_source_patches(sets[:, :10], 16)  # fewer points than k: k = P
+    _assert_same_patches(small, sets[:, :10], 16)
+    empty = L.batched_source_patches(sets[:0], 16)
+    assert empty.idx.shape == (0, 300, 16) and empty.normals.shape == (0, 300, 3)
+    with pytest.raises(ValueError, match=r"\[S, P, 3\]"):
+        L.batched_source_patches(sets[0], 16)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_batched_source_patches_equal_the_per_step_ones_on_cuda(sync_free):
+    """On CUDA the sets' distance matrices are ranked together (one batched product and top-k per
+    chunk) instead of one by one: the same neighbours as the per-set search."""
+    sets = _step_sets(20, 1024).cuda()
+    with L.sync_free_3x3(sync_free):
+        _assert_same_patches(L.batched_source_patches(sets, 16, chunk_elements=7 * 1024 * 1024), sets, 16)
+
+
+def test_shared_deformed_patches_give_the_standalone_losses(monkeypatch):
+    """The normal and point-to-surface losses on one shared `deformed_patches` equal the losses
+    that compute it themselves: the same values bit for bit, the same gradients up to the order
+    in which the two losses' contributions are summed."""
+    pts = _chair_points(800, seed=6)
+    patches = L.source_patches(pts, 16)
+    for sync_free in (False, True):
+        monkeypatch.setattr(L, "_sync_free", lambda t, on=sync_free: on)
+        deformed = (
+            pts * torch.tensor([1.1, 0.8, 1.2], dtype=torch.float64) + 0.1 * torch.cos(2 * pts)
+        ).requires_grad_()
+        alone = [L.normal_loss(patches, deformed), L.point_to_surface_loss(patches, deformed, 3.0)]
+        grad_alone = torch.autograd.grad(alone[0] + 2 * alone[1], deformed)[0]
+        geometry = L.deformed_patches(patches, deformed)
+        shared = [
+            L.normal_loss(patches, deformed, geometry),
+            L.point_to_surface_loss(patches, deformed, 3.0, geometry=geometry),
+        ]
+        grad_shared = torch.autograd.grad(shared[0] + 2 * shared[1], deformed)[0]
+        assert geometry.normals.requires_grad is False and geometry.cov.requires_grad
+        for a, b in zip(shared, alone, strict=True):
+            assert torch.equal(a, b)
+        assert (grad_shared - grad_alone).abs().max() <= 1e-13 * grad_alone.abs().max()
+
+
+@pytest.mark.parametrize("variant", ["default", "source_normals", "sync_free"])
+def test_learning_with_precomputed_patches_matches_the_per_step_search(monkeypatch, variant):
+    """A stage's source patches searched before its first step give the cages (and losses) that a
+    search at every step gives, with the user's source normals and with the CUDA-graph
+    formulation (closed-form eigenvectors, exhaustive neighbour search) too."""
+    import cagegs_ns.cage.learn as learn_mod
+    import cagegs_ns.ops.chamfer as chamfer_mod
+
+    src, tgt = _blob(1500, 0), _blob(1500, 1, aspect=(1.2, 0.5, 0.5))
+    normals = src / src.norm(dim=1, keepdim=True) if variant == "source_normals" else None
+    if variant == "sync_free":
+        monkeypatch.setattr(L, "_sync_free", lambda t: True)
+        monkeypatch.setattr(chamfer_mod, "KD_TREE_MIN_PAIRS", float("inf"))
+    cfg = CageLearnConfig(
+        num_steps=12, refine_steps=6, warmup_fraction=0.25, batch_size=400, encoder_points=256
+    )
+    got = learn_cages(src, tgt, cfg, source_normals=normals, progress=False)
+    assert got.timings["setup.patches"] >= 0 and got.timings["refine.patches"] >= 0
+
+    original = learn_mod._loss_terms
+    seen: list[bool] = []
+
+    def per_step_search(*args):
+        seen.append(args[-1] is not None)
+        return original(*args[:-1], None)  # no precomputed patches: searched here
+
+    monkeypatch.setattr(learn_mod, "_loss_terms", per_step_search)
+    ref = learn_cages(src, tgt, cfg, source_normals=normals, progress=False)
+    assert len(seen) == 18 and all(seen)
+    for a, b in ((got.cage_src, ref.cage_src), (got.cage_dst, ref.cage_dst)):
+        assert (a.verts - b.verts).abs().max() <= 1e-12
+    for a, b in zip(got.losses, ref.losses, strict=True):
+        for key in b:
+            assert abs(a[key] - b[key]) <= 1e-12 * abs(b[key]) + 1e-15, key
+
+
+def test_no_patches_without_shape_losses():
+    """With the normal and point-to-surface weights at 0 no patches are searched or fed in."""
+    from cagegs_ns.cage.learn import _stage_patches
+
+    cfg = CageLearnConfig(normal_weight=0.0, p2f_weight=0.0, num_steps=4, refine_steps=2, batch_size=128)
+    assert _stage_patches(cfg, _blob(100), torch.zeros(3, 50, dtype=torch.long), False) is None
+    res = learn_cages(_blob(600), _blob(600, 1), cfg, progress=False)
+    assert "normal" not in res.losses[0] and "p2f" not in res.losses[0]

@@ -105,7 +105,9 @@ class LearnedCages:
         timings: seconds per stage (``setup``, ``learn`` (both stages), ``refine`` (the second
             stage alone), ``eval``, ``total``), ``per_step`` (one network step), the set-up's
             phases (``setup.inputs``, ``setup.template``, ``setup.network``, ``setup.optimizer``,
-            ``setup.subsets``, ``setup.mvc_pool``) and per stage (``warmup``, ``network``,
+            ``setup.subsets`` (with every step's batch), ``setup.mvc_pool``, ``setup.patches``
+            (every network step's source patches)), ``refine.patches`` (the refinement steps'
+            source patches, part of ``refine``) and per stage (``warmup``, ``network``,
             ``refine``) its first step (``<stage>.first_step``) and, on CUDA, the step that
             captured its graph (``<stage>.capture``).
         source_center, source_scale, target_center, target_scale: the normalisations
@@ -361,8 +363,12 @@ def _loss_terms(
     frozen: bool,
     progress: float,
     normals: Tensor | None,
+    patches: L.LocalPatches | None = None,
 ) -> dict[str, Tensor]:
-    """The weighted loss terms of one step (normalised frame; the source bbox centre is 0)."""
+    """The weighted loss terms of one step (normalised frame; the source bbox centre is 0).
+
+    ``patches`` are the source patches of ``xs`` (:func:`_stage_patches`); without them they are
+    searched here."""
     deformed = phi @ cage_dst
     terms: dict[str, Tensor] = {"chamfer": cfg.chamfer_weight * L.alignment_loss(deformed, xt)}
     if not frozen and cfg.mvc_weight > 0:
@@ -377,18 +383,61 @@ def _loss_terms(
         return L.ramp_weight(w, progress) if cfg.ramp_shape_losses else w
 
     if cfg.normal_weight > 0 or cfg.p2f_weight > 0:
-        patches = L.source_patches(xs, cfg.knn)
+        if patches is None:
+            patches = L.source_patches(xs, cfg.knn)
+        geometry = L.deformed_patches(patches, deformed)
         if cfg.normal_weight > 0:
             ref = patches if normals is None else replace(patches, normals=normals)
-            terms["normal"] = weight(cfg.normal_weight) * L.normal_loss(ref, deformed)
+            terms["normal"] = weight(cfg.normal_weight) * L.normal_loss(ref, deformed, geometry)
         if cfg.p2f_weight > 0:
-            terms["p2f"] = weight(cfg.p2f_weight) * L.point_to_surface_loss(patches, deformed)
+            terms["p2f"] = weight(cfg.p2f_weight) * L.point_to_surface_loss(
+                patches, deformed, geometry=geometry
+            )
     if cfg.symmetry is not None and cfg.symmetry_weight > 0:
         sym = L.symmetry_loss(deformed, cfg.symmetry)
         if not frozen:
             sym = sym + L.symmetry_loss(cage_src, cfg.symmetry)
         terms["sym"] = cfg.symmetry_weight * sym
     return terms
+
+
+def _stage_patches(
+    cfg: CageLearnConfig, pool: Tensor, batches: Tensor, use_graph: bool
+) -> L.LocalPatches | None:
+    """The source patches of every step of a stage, searched before its first step: ``idx``
+    [S, P, k], ``normals`` [S, P, 3], ``offsets`` [S, P] for the batches ``pool[batches[s]]``
+    (None when no shape loss needs them). The same patches as a per-step
+    :func:`cagegs_ns.cage.losses.source_patches`, with the eigenvectors the step's own device
+    path takes (closed form for a CUDA-graphed step)."""
+    if not (cfg.normal_weight > 0 or cfg.p2f_weight > 0) or batches.numel() == 0:
+        return None
+    with L.sync_free_3x3(use_graph):
+        return L.batched_source_patches(pool[batches], cfg.knn)
+
+
+def _patch_inputs(patches: L.LocalPatches | None) -> dict[str, Tensor]:
+    """Static step inputs for one step's slice of :func:`_stage_patches` (none without patches)."""
+    if patches is None:
+        return {}
+    return {
+        "idx": torch.zeros_like(patches.idx[0]),
+        "normals": torch.zeros_like(patches.normals[0]),
+        "offsets": torch.zeros_like(patches.offsets[0]),
+    }
+
+
+def _patch_values(patches: L.LocalPatches | None, step: int) -> dict[str, Tensor]:
+    """Step ``step``'s patches, to be copied into the inputs of :func:`_patch_inputs`."""
+    if patches is None:
+        return {}
+    return {"idx": patches.idx[step], "normals": patches.normals[step], "offsets": patches.offsets[step]}
+
+
+def _step_patches(inp: dict[str, Tensor]) -> L.LocalPatches | None:
+    """The step's source patches from its static inputs (None: the stage has none)."""
+    if "idx" not in inp:
+        return None
+    return L.LocalPatches(idx=inp["idx"], normals=inp["normals"], offsets=inp["offsets"])
 
 
 def _refine_deformed_cage(
@@ -402,10 +451,12 @@ def _refine_deformed_cage(
     gen: torch.Generator,
     log: _LossLog,
     use_graph: bool = False,
+    phases: dict[str, float] | None = None,
 ) -> tuple[Tensor, _Stepper | None]:
     """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame).
 
-    Returns the refined cage and the stage's stepper (None without steps), released."""
+    Returns the refined cage and the stage's stepper (None without steps), released. The search
+    of the stage's source patches is timed into ``phases`` (``refine.patches``)."""
     device = pool.device
     phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
     verts = torch.nn.Parameter(cage_dst.clone())
@@ -415,14 +466,31 @@ def _refine_deformed_cage(
     )
     if cfg.refine_steps <= 0:
         return verts.detach(), None
-    inputs = {"bi": torch.zeros_like(batches_s[0]), "ti": torch.zeros_like(batches_t[0])}
+    laps = _Lap(device, phases if phases is not None else {})
+    patches = _stage_patches(cfg, pool, batches_s, use_graph)
+    laps.lap("refine.patches")
+    inputs = {
+        "bi": torch.zeros_like(batches_s[0]),
+        "ti": torch.zeros_like(batches_t[0]),
+        **_patch_inputs(patches),
+    }
     names: list[str] = []
 
     def step_fn(inp: dict[str, Tensor]) -> Tensor:
         bi = inp["bi"]
         ns = None if pool_normals is None else pool_normals[bi]
         terms = _loss_terms(
-            cfg, pool[bi], tgt[inp["ti"]], phi_pool[bi], cage_src, verts, faces, True, 1.0, ns
+            cfg,
+            pool[bi],
+            tgt[inp["ti"]],
+            phi_pool[bi],
+            cage_src,
+            verts,
+            faces,
+            True,
+            1.0,
+            ns,
+            _step_patches(inp),
         )
         names[:] = list(terms)
         values = torch.stack([v.to(torch.float64) for v in terms.values()])
@@ -436,7 +504,8 @@ def _refine_deformed_cage(
         _adapt(device, step)
         for g in optim.param_groups:  # the first stage's schedule
             _set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
-        log.add(names, stepper({"bi": batches_s[step], "ti": batches_t[step]}))
+        values = {"bi": batches_s[step], "ti": batches_t[step], **_patch_values(patches, step)}
+        log.add(names, stepper(values))
     log.flush()
     stepper.release()
     return verts.detach(), stepper
@@ -661,22 +730,25 @@ def learn_cages(
     # of its weights and the cages returned are exactly the ones that were optimised.
     enc_src = src[_subset(src.shape[0], cfg.encoder_points, gen, device)]
     enc_tgt = tgt[_subset(tgt.shape[0], cfg.encoder_points, gen, device)]
+    batches_s, batches_t = _draw_batches(
+        cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
+    )
     laps.lap("setup.subsets")
     phi_pool = None
     if warmup_steps > 0:
         phi_pool, _ = mean_value_coordinates_chunked(pool, c0.verts, faces, chunk_elements=1 << 19)
     laps.lap("setup.mvc_pool")
+    patches = _stage_patches(cfg, pool, batches_s, use_graph)
+    laps.lap("setup.patches")
     t_setup = time.perf_counter() - t0
 
     history: list[dict[str, float]] = []
     t1 = time.perf_counter()
-    batches_s, batches_t = _draw_batches(
-        cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
-    )
     inputs = {  # the step's inputs (a captured step reads them from these very tensors)
         "bi": torch.zeros(min(cfg.batch_size, pool.shape[0]), dtype=torch.long, device=device),
         "ti": torch.zeros(min(cfg.batch_size, tgt.shape[0]), dtype=torch.long, device=device),
         "ramp": torch.zeros((), dtype=torch.float64, device=device),
+        **_patch_inputs(patches),
     }
     names: dict[bool, list[str]] = {}
 
@@ -690,7 +762,9 @@ def learn_cages(
                 phi = phi_pool[bi]
             else:
                 phi, _ = mean_value_coordinates(xs, cage_src, faces)
-            terms = _loss_terms(cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, inp["ramp"], ns)
+            terms = _loss_terms(
+                cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, inp["ramp"], ns, _step_patches(inp)
+            )
             names[frozen] = list(terms)
             values = torch.stack([v.to(torch.float64) for v in terms.values()])
             total = values.sum()
@@ -722,7 +796,13 @@ def learn_cages(
                 _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
             if step == warmup_steps and True in steppers:
                 steppers[True].release()  # frees the warm-up graph
-            vals = steppers[frozen]({"bi": batches_s[step], "ti": batches_t[step], "ramp": frac})
+            values = {
+                "bi": batches_s[step],
+                "ti": batches_t[step],
+                "ramp": frac,
+                **_patch_values(patches, step),
+            }
+            vals = steppers[frozen](values)
             log.add(names[frozen], vals)
         log.flush()
         for frozen, stepper in steppers.items():
@@ -737,7 +817,7 @@ def learn_cages(
         if cfg.refine_steps > 0:
             refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
             cage_dst, refine_stepper = _refine_deformed_cage(
-                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph
+                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph, phases
             )
             stages += [refine_stepper] if refine_stepper is not None else []
             for key, sec in (refine_stepper.seconds if refine_stepper is not None else {}).items():

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.cage.template import radial_gauge
-from cagegs_ns.ops.chamfer import chamfer_distance, knn_indices
+from cagegs_ns.ops.chamfer import DEFAULT_CHUNK_ELEMENTS, chamfer_distance, knn_indices
 from cagegs_ns.types import Cage
 
 NEURALCAGE_WEIGHTS = {"chamfer": 1.0, "mvc": 0.1, "symmetry": 0.5, "p2f": 0.1, "normal": 0.1}
@@ -240,7 +240,93 @@ def source_patches(points: Tensor, k: int = NEURALCAGE_KNN) -> LocalPatches:
     return LocalPatches(idx=idx, normals=normals, offsets=offsets)
 
 
-def _pca_normals(cov: Tensor, iterations: int = 2) -> Tensor:
+def batched_source_patches(
+    points: Tensor, k: int = NEURALCAGE_KNN, chunk_elements: int | None = None
+) -> LocalPatches:
+    """:func:`source_patches` of many sample sets at once (no gradient).
+
+    The patches of ``points[s]`` are those :func:`source_patches` gives for it: on the CPU each
+    set's neighbours come from the same search (a k-d tree for large sets); elsewhere the sets'
+    distance matrices are computed and ranked together, a few sets at a time. Normals and offsets
+    agree with the per-set call up to rounding.
+
+    Args:
+        points: [S, P, 3] S sets of P source samples (normalised frame).
+        k: neighbourhood size (at most P are taken).
+        chunk_elements: budget of distances (and of patch entries) held at once (default
+            ``cagegs_ns.ops.chamfer.DEFAULT_CHUNK_ELEMENTS``).
+
+    Returns:
+        Patches with ``idx`` [S, P, k] (indices into each set), ``normals`` [S, P, 3] and
+        ``offsets`` [S, P].
+    """
+    if points.dim() != 3 or points.shape[2] != 3:
+        raise ValueError(f"points must have shape [S, P, 3], got {tuple(points.shape)}")
+    sets, num = points.shape[0], points.shape[1]
+    k = min(k, num)
+    budget = chunk_elements or DEFAULT_CHUNK_ELEMENTS
+    per_chunk = max(1, budget // max(1, num * max(num, k * 3)))
+    idx_out, normal_out, offset_out = [], [], []
+    with torch.no_grad():
+        points = points.detach()
+        for start in range(0, sets, per_chunk):
+            chunk = points[start : start + per_chunk]
+            if chunk.device.type == "cpu":
+                idx = torch.stack([knn_indices(p, p, k) for p in chunk])
+            else:
+                # knn_indices' exhaustive ranking, for the whole chunk at once
+                r_sq = (chunk * chunk).sum(-1)
+                d = r_sq[:, None, :] - 2.0 * torch.bmm(chunk, chunk.transpose(1, 2))
+                idx = torch.topk(d, k, dim=2, largest=False, sorted=True).indices
+            flat = chunk.reshape(-1, 3).to(torch.float64)
+            base = torch.arange(chunk.shape[0], device=idx.device) * num
+            cov, center = _patch_covariance(flat, (idx + base[:, None, None]).reshape(-1, k))
+            normals = smallest_eigenvector(cov)
+            offsets = ((flat - center) * normals).sum(-1)
+            idx_out.append(idx)
+            normal_out.append(normals.reshape(chunk.shape[0], num, 3))
+            offset_out.append(offsets.reshape(chunk.shape[0], num))
+    if not idx_out:
+        empty = points.new_zeros(0, num, 3, dtype=torch.float64)
+        return LocalPatches(
+            idx=torch.zeros(0, num, k, dtype=torch.long, device=points.device),
+            normals=empty,
+            offsets=empty[..., 0],
+        )
+    return LocalPatches(idx=torch.cat(idx_out), normals=torch.cat(normal_out), offsets=torch.cat(offset_out))
+
+
+@dataclass
+class DeformedPatches:
+    """PCA geometry of the source patches' neighbourhoods on the deformed samples, computed once
+    per step for both the normal and the point-to-surface loss (see :func:`deformed_patches`).
+
+    Attributes:
+        cov: [P, 3, 3] patch covariances (differentiable w.r.t. the deformed samples).
+        center: [P, 3] patch centroids (differentiable).
+        normals: [P, 3] smallest-eigenvalue unit eigenvectors of ``cov`` (no gradient; sign
+            arbitrary).
+    """
+
+    cov: Tensor
+    center: Tensor
+    normals: Tensor
+
+
+def deformed_patches(patches: LocalPatches, deformed: Tensor) -> DeformedPatches:
+    """Covariance, centroid and (detached) PCA normal of every source patch on the deformed samples.
+
+    Args:
+        patches: source patches from :func:`source_patches`.
+        deformed: [P, 3] deformed source samples, in the same order.
+    """
+    cov, center = _patch_covariance(deformed, patches.idx)
+    with torch.no_grad():
+        normals = smallest_eigenvector(cov.detach())
+    return DeformedPatches(cov=cov, center=center, normals=normals)
+
+
+def _pca_normals(cov: Tensor, iterations: int = 2, start: Tensor | None = None) -> Tensor:
     """Unit smallest-eigenvalue eigenvectors of [P, 3, 3] covariances, differentiable.
 
     The value comes from :func:`smallest_eigenvector` (no gradient); ``iterations``
@@ -248,10 +334,12 @@ def _pca_normals(cov: Tensor, iterations: int = 2) -> Tensor:
     gradient of ``eigh`` this stays finite where the two largest eigenvalues coincide (a
     disc-shaped patch); where the patch is flat (smallest eigenvalue well below the others, the
     case where a normal means something) it matches the exact eigenvector derivative to
-    O((lambda_0 / lambda_1)^iterations).
+    O((lambda_0 / lambda_1)^iterations). ``start``, when given, is that value already computed.
     """
-    with torch.no_grad():
-        n = smallest_eigenvector(cov.detach())
+    if start is None:
+        with torch.no_grad():
+            start = smallest_eigenvector(cov.detach())
+    n = start
     trace = cov.diagonal(dim1=1, dim2=2).sum(-1)
     eye = torch.eye(3, dtype=cov.dtype, device=cov.device)
     reg = cov + (1e-9 * trace + 1e-30)[:, None, None] * eye
@@ -264,7 +352,7 @@ def _pca_normals(cov: Tensor, iterations: int = 2) -> Tensor:
     return n
 
 
-def normal_loss(patches: LocalPatches, deformed: Tensor) -> Tensor:
+def normal_loss(patches: LocalPatches, deformed: Tensor, geometry: DeformedPatches | None = None) -> Tensor:
     """Normal preservation: mean ``1 - |cos|`` between source and deformed PCA patch normals.
 
     The deformed patches reuse the source neighbourhoods (as NeuralCage's ``NormalLoss``); the
@@ -273,14 +361,21 @@ def normal_loss(patches: LocalPatches, deformed: Tensor) -> Tensor:
     Args:
         patches: source patches from :func:`source_patches`.
         deformed: [P, 3] deformed source samples, in the same order.
+        geometry: :func:`deformed_patches` of ``patches`` and ``deformed``, if already computed
+            (the point-to-surface loss needs the same).
     """
-    cov, _ = _patch_covariance(deformed, patches.idx)
-    n_def = _pca_normals(cov)
-    cos = (n_def * patches.normals.to(cov.dtype)).sum(-1)
+    geometry = geometry if geometry is not None else deformed_patches(patches, deformed)
+    n_def = _pca_normals(geometry.cov, start=geometry.normals)
+    cos = (n_def * patches.normals.to(geometry.cov.dtype)).sum(-1)
     return (1.0 - cos.abs()).mean()
 
 
-def point_to_surface_loss(patches: LocalPatches, deformed: Tensor, bend_weight: float = 5.0) -> Tensor:
+def point_to_surface_loss(
+    patches: LocalPatches,
+    deformed: Tensor,
+    bend_weight: float = 5.0,
+    geometry: DeformedPatches | None = None,
+) -> Tensor:
     """NeuralCage's point-to-surface ("p2f", ``LocalFeatureLoss``) detail-preservation term.
 
     For every sample, the distance to the PCA plane of its kNN patch is computed on the source and
@@ -294,11 +389,11 @@ def point_to_surface_loss(patches: LocalPatches, deformed: Tensor, bend_weight: 
         patches: source patches from :func:`source_patches`.
         deformed: [P, 3] deformed source samples.
         bend_weight: weight of the flat → curved term (NeuralCage: 5).
+        geometry: :func:`deformed_patches` of ``patches`` and ``deformed``, if already computed
+            (the normal loss needs the same).
     """
-    cov, center = _patch_covariance(deformed, patches.idx)
-    with torch.no_grad():
-        n_def = smallest_eigenvector(cov.detach())
-    d_def = ((deformed - center) * n_def).sum(-1).abs()
+    geometry = geometry if geometry is not None else deformed_patches(patches, deformed)
+    d_def = ((deformed - geometry.center) * geometry.normals).sum(-1).abs()
     d_src = patches.offsets.to(deformed.dtype).abs()
     return (d_src - d_def).square().mean() + bend_weight * torch.relu(d_def - d_src).square().mean()
 
