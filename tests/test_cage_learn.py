@@ -666,38 +666,42 @@ def test_rate_schedule_reaches_every_step(device):
     assert len(set(totals[30:44])) > 1 and len(set(totals[44:50])) == 1  # refinement: 14 = 0.7 * 20
 
 
-def test_learning_with_the_fused_coordinates_gives_the_same_cages(monkeypatch):
-    """The fused kernel (on CUDA by default) learns the same cages as PyTorch's formula: here both
-    run on the CPU, the kernel switched on as learn_cages does on a GPU."""
+def test_learning_with_the_fused_kernels_gives_the_same_cages(monkeypatch):
+    """The fused kernels (on CUDA by default) learn the same cages as PyTorch's formulas: here both
+    run on the CPU on the sync-free formulas a CUDA-graphed step takes, the kernels switched on as
+    learn_cages does on a GPU."""
     from cagegs_ns.cage import learn as learn_mod
     from cagegs_ns.ops import native
 
     if not native.available("cpu", warn=False):
         pytest.skip("no C++ compiler to build the CPU kernel")
+    monkeypatch.setattr(L, "_sync_free", lambda t: True)
     g = torch.Generator().manual_seed(0)
-    src = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor(
-        [1.0, 0.5, 0.4], dtype=torch.float64
-    )
-    tgt = torch.rand(3000, 3, generator=g, dtype=torch.float64) * torch.tensor(
-        [0.5, 1.0, 0.4], dtype=torch.float64
-    )
+    scale_s = torch.tensor([1.0, 0.5, 0.4], dtype=torch.float64)
+    scale_t = torch.tensor([0.5, 1.0, 0.4], dtype=torch.float64)
+    src = torch.rand(3000, 3, generator=g, dtype=torch.float64) * scale_s
+    tgt = torch.rand(3000, 3, generator=g, dtype=torch.float64) * scale_t
     cfg = CageLearnConfig(num_steps=40, refine_steps=10, batch_size=256, encoder_points=512)
     ref = learn_cages(src, tgt, cfg, progress=False)
-    calls = []
-    real_phi = native.phi
+    calls = {"phi": 0, "patch_terms": 0}
+    for name in calls:
+        real = getattr(native, name)
 
-    def counting_phi(*args):
-        calls.append(args[0].shape[0])
-        return real_phi(*args)
+        def counting(*args, _real=real, _name=name):
+            calls[_name] += 1
+            return _real(*args)
 
-    monkeypatch.setattr(native, "phi", counting_phi)
+        monkeypatch.setattr(native, name, counting)
     monkeypatch.setattr(learn_mod, "_use_fused_kernel", lambda cfg, device: True)
     got = learn_cages(src, tgt, cfg, progress=False)
     assert got.fused_kernels and not ref.fused_kernels
-    assert len(calls) > 30  # every unfrozen step, the pool's and the evaluation's coordinates
-    assert torch.allclose(got.cage_src.verts, ref.cage_src.verts, rtol=0, atol=1e-7)
-    assert torch.allclose(got.cage_dst.verts, ref.cage_dst.verts, rtol=0, atol=1e-7)
-    assert abs(got.chamfer_after - ref.chamfer_after) < 1e-7
+    assert calls["phi"] > 30  # every unfrozen step, the pool's and the evaluation's coordinates
+    assert calls["patch_terms"] == 50  # every step of both stages
+    assert torch.allclose(got.cage_src.verts, ref.cage_src.verts, rtol=0, atol=1e-9)
+    assert torch.allclose(got.cage_dst.verts, ref.cage_dst.verts, rtol=0, atol=1e-9)
+    assert abs(got.chamfer_after - ref.chamfer_after) < 1e-9
+    for a, b in zip(got.losses, ref.losses, strict=True):
+        assert a.keys() == b.keys() and all(abs(a[k] - b[k]) <= 1e-9 * (1 + abs(b[k])) for k in a)
 
 
 def _step_sets(num_sets: int, size: int, seed: int = 4) -> torch.Tensor:

@@ -21,7 +21,7 @@ from cagegs_ns.cage.network import CageNetwork
 from cagegs_ns.cage.template import fit_template, resolve_template
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
-from cagegs_ns.ops.native import fused_kernels
+from cagegs_ns.ops.native import fused_kernels, fused_kernels_on
 from cagegs_ns.threads import adapt_threads
 from cagegs_ns.types import Cage
 
@@ -390,7 +390,15 @@ def _loss_terms(
     def weight(w: float) -> float:
         return L.ramp_weight(w, progress) if cfg.ramp_shape_losses else w
 
-    if cfg.normal_weight > 0 or cfg.p2f_weight > 0:
+    if (cfg.normal_weight > 0 or cfg.p2f_weight > 0) and fused_kernels_on():
+        if patches is None:
+            patches = L.source_patches(xs, cfg.knn)
+        normal_terms, p2f_terms = L.fused_patch_terms(patches, deformed, normals)
+        if cfg.normal_weight > 0:
+            terms["normal"] = weight(cfg.normal_weight) * normal_terms.mean()
+        if cfg.p2f_weight > 0:
+            terms["p2f"] = weight(cfg.p2f_weight) * p2f_terms.mean()
+    elif cfg.normal_weight > 0 or cfg.p2f_weight > 0:
         if patches is None:
             patches = L.source_patches(xs, cfg.knn)
         geometry = L.deformed_patches(patches, deformed)
