@@ -143,6 +143,71 @@ def test_run_library_api_ply(ply_source, stretched_target, tmp_path):
     assert {"resolve_target", "load_source", "select", "cage", "deform", "write"} <= set(outcome.timings)
 
 
+def _spy_drawings(monkeypatch) -> list:
+    """Records every report drawing's calls (start, finish, cancel) as (drawing, name) pairs."""
+    import cagegs_ns.cage.report as report_mod
+
+    calls: list = []
+    for name in ("start", "finish", "cancel"):
+        real = getattr(report_mod.ReportDrawing, name)
+
+        def spy(self, *args, _real=real, _name=name):
+            calls.append((self, _name))
+            return _real(self, *args)
+
+        monkeypatch.setattr(report_mod.ReportDrawing, name, spy)
+    return calls
+
+
+def test_run_draws_the_report_while_learning_where_it_overlaps(
+    ply_source, stretched_target, tmp_path, monkeypatch
+):
+    """Where the report overlaps the job (a GPU), the drawing gets the samples before learning and
+    the learned pair after it, and its PNG is written."""
+    import cagegs_ns.job as job_mod
+
+    monkeypatch.setattr(job_mod, "_report_overlaps", lambda device: True)
+    calls = _spy_drawings(monkeypatch)
+    out = tmp_path / "out.ply"
+    job = _fast(
+        Job(
+            source=Source(ply=ply_source),
+            target=Target(path=stretched_target),
+            output=Output(output_ply=out),
+            runtime=Runtime(device="cpu", progress=False, threads=1),
+        )
+    )
+    run(job)
+    assert [name for _, name in calls] == ["start", "finish"]
+    png = (tmp_path / "out.deform_report.png").read_bytes()
+    assert png == calls[0][0].result()
+
+
+def test_failed_learning_cancels_the_report_drawing(ply_source, stretched_target, tmp_path, monkeypatch):
+    import cagegs_ns.job as job_mod
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("learning broke")
+
+    monkeypatch.setattr(job_mod, "_report_overlaps", lambda device: True)
+    monkeypatch.setattr(job_mod, "learn_cages", broken)
+    calls = _spy_drawings(monkeypatch)
+    job = _fast(
+        Job(
+            source=Source(ply=ply_source),
+            target=Target(path=stretched_target),
+            output=Output(output_ply=tmp_path / "out.ply"),
+            runtime=Runtime(device="cpu", progress=False, threads=1),
+        )
+    )
+    with pytest.raises(RuntimeError, match="learning broke"):
+        run(job)
+    assert [name for _, name in calls] == ["start", "cancel"]
+    thread = calls[0][0]._thread._thread
+    thread.join(60)
+    assert not thread.is_alive() and not list(tmp_path.iterdir())
+
+
 def test_run_writes_a_run_with_the_schema_buffers(example_run, tmp_path):
     from cagegs_ns.io.checkpoint import find_latest_checkpoint
 
