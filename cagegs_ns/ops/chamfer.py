@@ -80,7 +80,12 @@ def knn_indices(query: Tensor, ref: Tensor, k: int = 1, chunk_elements: int | No
             q = q_all[start : start + step]
             # |q|^2 is constant per row, so it does not change the ranking.
             d = r_sq[None, :] - 2.0 * (q @ r.T)
-            out.append(torch.topk(d, k, dim=1, largest=False, sorted=True).indices)
+            # one neighbour: a single reduction (a top-k runs several radix passes on a GPU)
+            out.append(
+                d.argmin(1, keepdim=True)
+                if k == 1
+                else torch.topk(d, k, dim=1, largest=False, sorted=True).indices
+            )
     return torch.cat(out) if out else query.new_zeros(0, k, dtype=torch.long)
 
 
