@@ -22,12 +22,10 @@ from __future__ import annotations
 import math
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Literal, Optional, Tuple, Union
+from typing import Any, Callable, Literal, Optional, Tuple, Union
 
 import torch
 import tyro
@@ -42,9 +40,6 @@ from cagegs_ns.ops.deform import DeformField, DeformSettings, deform_splats, int
 from cagegs_ns.select import SelectionSettings
 from cagegs_ns.threads import Background, configure_threads
 from cagegs_ns.types import Cage, Splats
-
-if TYPE_CHECKING:
-    from cagegs_ns.cage.report import ReportDrawing
 
 CONSOLE = Console(stderr=True, soft_wrap=True)
 
@@ -838,7 +833,6 @@ def learn_cage(
     keep_target_scale: bool = False,
     device: torch.device | str = "cpu",
     progress: bool = True,
-    before_learning: Callable[[torch.Tensor, torch.Tensor], None] | None = None,
 ) -> CageResult:
     """Learns the cage pair carrying the source samples onto the target samples.
 
@@ -852,9 +846,6 @@ def learn_cage(
         keep_target_scale: give the deformed cage the target's size.
         device: where to learn.
         progress: show a progress bar.
-        before_learning: called with the source and target samples learning starts from (the
-            target after any yaw turn) just before it starts, e.g. a report drawing's
-            :meth:`~cagegs_ns.cage.report.ReportDrawing.start`.
     """
     from cagegs_ns.targets import rotation_about_up, search_yaw
 
@@ -871,8 +862,6 @@ def learn_cage(
         report["yaw_search"] = {"chosen_deg": yaw, "chamfer_by_yaw_deg": scores}
         listing = ", ".join(f"{k:g}°: {v:.5f}" for k, v in scores.items())
         CONSOLE.print(f"[bold]target yaw[/bold] auto → {yaw:g}° (Chamfer by yaw: {listing})")
-    if before_learning is not None:
-        before_learning(points, target_points)
     t0 = time.perf_counter()
     learned = learn_cages(
         points.to(device),
@@ -1071,19 +1060,13 @@ def report_files(
     report_png: bool = True,
     title: str | None = None,
     background: bool = False,
-    drawing: ReportDrawing | None = None,
 ) -> dict[str, bytes | str | Callable[[], bytes]]:
     """The files beside the result: cages as OBJ (``cage_interpolated.obj`` when λ ≠ 1) and the
     report PNG (``deform_report.png``: the learned, manual or fitted cages over the source).
 
     With ``background`` the PNG is drawn in a thread that overlaps what the caller does next, and
     its entry is a function that waits for the bytes (and raises the drawing's error), which
-    :func:`write` and ``write_run`` call when they write the file.
-
-    ``drawing``, a report drawing started with the samples the pair was learned from (see
-    :class:`~cagegs_ns.cage.report.ReportDrawing`), is finished with the learned pair instead of
-    drawing the PNG anew: its thread adds what depends on the cages and writes the PNG meanwhile
-    (the entry is then always such a function). A drawing that is not used is cancelled."""
+    :func:`write` and ``write_run`` call when they write the file."""
     from cagegs_ns.cage.report import cage_report_drawing, report_drawing
     from cagegs_ns.io.mesh import obj_text
 
@@ -1100,19 +1083,13 @@ def report_files(
     if cages.png is not None:
         files["deform_report.png"] = cages.png
     elif report_png and source_points is not None:
-        if drawing is not None and drawing.started and cages.learned is not None:
-            files["deform_report.png"] = drawing.finish(cages.learned)
-            drawing = None
+        if cages.learned is not None:
+            draw = report_drawing(cages.learned, source_points, cages.target_points, title=title)
         else:
-            if cages.learned is not None:
-                draw = report_drawing(cages.learned, source_points, cages.target_points, title=title)
-            else:
-                draw = cage_report_drawing(cs, cd, source_points, title=title)
-            files["deform_report.png"] = (
-                Background(draw, name="cagegs-report-png").result if background else draw()
-            )
-    if drawing is not None:
-        drawing.cancel()
+            draw = cage_report_drawing(cs, cd, source_points, title=title)
+        files["deform_report.png"] = (
+            Background(draw, name="cagegs-report-png").result if background else draw()
+        )
     return files
 
 
@@ -1225,22 +1202,6 @@ def _box_buffers(box: Any) -> dict[str, torch.Tensor]:
     return buffers_of(box)
 
 
-def _report_overlaps(device: torch.device) -> bool:
-    """Whether the report figure is drawn while the job goes on (on a GPU: the CPU is free)."""
-    return device.type == "cuda"
-
-
-@contextmanager
-def _cancelled_on_error(drawing: ReportDrawing | None) -> Iterator[None]:
-    """Cancels ``drawing`` (if any) when the block raises, so that its thread waits no longer."""
-    try:
-        yield
-    except BaseException:
-        if drawing is not None:
-            drawing.cancel()
-        raise
-
-
 def run(job: Job) -> Outcome:
     """Runs the job stage by stage and returns what it produced.
 
@@ -1299,18 +1260,15 @@ def run(job: Job) -> Outcome:
         notes += selection.notes
         report.update(selection.report)
 
-    # The report figure is drawn in a thread. On a GPU it overlaps the learning (imports, and
-    # the part of a learned pair's figure that needs no cages), the deformation and the write; on
-    # the CPU only the write, as it would take cores from the intra-op threads of the learning and
-    # the deformation.
-    overlap = _report_overlaps(device)
-    png_title = f"{source.label} → {target.path.name if target.path is not None else 'target'}"
-    drawing = None
+    # The report figure is drawn in a thread. On a GPU it overlaps the learning (imports), the
+    # deformation and the write; on the CPU only the write, as it would take cores from the
+    # intra-op threads of the learning and the deformation.
+    overlap = device.type == "cuda"
     if overlap and job.output.report_png and target.kind == "shape":
-        from cagegs_ns.cage.report import ReportDrawing
+        from cagegs_ns.cage.report import preload_drawing
 
-        drawing = ReportDrawing(title=png_title)
-    with timer("cage"), _cancelled_on_error(drawing):
+        Background(preload_drawing, name="cagegs-report-preload")
+    with timer("cage"):
         if target.kind == "manual":
             cages = manual_cage(target)
         elif target.kind == "image":
@@ -1333,7 +1291,6 @@ def run(job: Job) -> Outcome:
                 keep_target_scale=job.output.keep_target_scale,
                 device=device,
                 progress=job.runtime.progress,
-                before_learning=None if drawing is None else drawing.start,
             )
             if selection.scene is None:
                 cages = learn_cage(
@@ -1368,9 +1325,8 @@ def run(job: Job) -> Outcome:
                 job.deform.interpolation,
                 source_points=learn_points if cages.method == "learn" else splats.means,
                 report_png=job.output.report_png,
-                title=png_title,
+                title=f"{source.label} → {target.path.name if target.path is not None else 'target'}",
                 background=True,
-                drawing=drawing,
             )
             return {**files, **target.files}
 
