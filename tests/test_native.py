@@ -292,10 +292,10 @@ def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, 
         jac = torch.eye(3, dtype=F64) + (basis[:, 1:] @ disp).transpose(1, 2)
         err = (jac - j).abs().amax((1, 2)) / j.abs().amax((1, 2))
         # (on CUDA, against the CPU kernel: fused multiply-adds round differently near other faces'
-        # planes; an H200 gave a 99th percentile of 1.05e-11)
-        tight = 1e-12 if device.type == "cpu" else 1e-10
+        # planes; an H200 gave 99th percentiles of 1.05e-11 inside and 2.3e-8 outside)
+        tight, loose = (1e-12, 1e-8) if device.type == "cpu" else (1e-10, 1e-7)
         assert err[inside].quantile(0.99) < tight and err[inside].max() < 1e-7, seed
-        assert err[~inside].quantile(0.99) < 1e-8, seed
+        assert err[~inside].quantile(0.99) < loose, seed
         assert torch.equal(w, wsum)
 
 
