@@ -296,7 +296,10 @@ def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, 
         tight, loose = (1e-12, 1e-8) if device.type == "cpu" else (1e-10, 1e-7)
         assert err[inside].quantile(0.99) < tight and err[inside].max() < 1e-7, seed
         assert err[~inside].quantile(0.99) < loose, seed
-        assert torch.equal(w, wsum)
+        if device.type == "cpu":
+            assert torch.equal(w, wsum)
+        else:  # the CPU kernel's W against the CUDA kernel's
+            torch.testing.assert_close(w, wsum, rtol=1e-8, atol=0)
 
 
 def test_basis_kernel_flags_surface_points(cpu_kernel):
