@@ -288,7 +288,12 @@ def test_basis_kernel_gives_the_weights_and_gradients_of_every_cage_map(device, 
     for seed, disp in enumerate((_bend(verts) - verts, 0.3 * torch.randn(verts.shape, dtype=F64))):
         m, j, w, f = native.map_and_jacobian(pts, verts, disp, faces, scale)
         assert not f.any()
-        torch.testing.assert_close(pts + basis[:, 0] @ disp, m, atol=1e-11, rtol=0)
+        mapped = pts + basis[:, 0] @ disp
+        torch.testing.assert_close(mapped[inside], m[inside], atol=1e-11, rtol=0)
+        # outside, the weights of both signs cancel: on CUDA the map agrees with the CPU kernel's
+        # to a relative 1e-7 of its size
+        outside_atol = 1e-11 if device.type == "cpu" else 1e-7 * float(m[~inside].abs().max())
+        torch.testing.assert_close(mapped[~inside], m[~inside], atol=outside_atol, rtol=0)
         jac = torch.eye(3, dtype=F64) + (basis[:, 1:] @ disp).transpose(1, 2)
         err = (jac - j).abs().amax((1, 2)) / j.abs().amax((1, 2))
         # (on CUDA, against the CPU kernel: fused multiply-adds round differently near other faces'
