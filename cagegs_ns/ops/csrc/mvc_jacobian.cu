@@ -54,191 +54,6 @@ constexpr double kEpsFace = 1e-12;
 constexpr double kEpsDegenerate = 1e-13;
 constexpr double kTiny = 1e-300;
 
-struct D {
-  double v, a, b, c;  // value and d/dx, d/dy, d/dz
-};
-
-HD D dconst(double v) { return D{v, 0.0, 0.0, 0.0}; }
-HD D operator+(D p, D q) { return D{p.v + q.v, p.a + q.a, p.b + q.b, p.c + q.c}; }
-HD D operator-(D p, D q) { return D{p.v - q.v, p.a - q.a, p.b - q.b, p.c - q.c}; }
-HD D operator-(double s, D q) { return D{s - q.v, -q.a, -q.b, -q.c}; }
-HD D operator-(D p, double s) { return D{p.v - s, p.a, p.b, p.c}; }
-HD D operator*(double s, D q) { return D{s * q.v, s * q.a, s * q.b, s * q.c}; }
-HD D operator*(D p, D q) {
-  return D{p.v * q.v, p.a * q.v + p.v * q.a, p.b * q.v + p.v * q.b, p.c * q.v + p.v * q.c};
-}
-HD D operator/(D p, D q) {
-  const double inv = 1.0 / q.v;
-  const double r = p.v * inv;
-  return D{r, (p.a - r * q.a) * inv, (p.b - r * q.b) * inv, (p.c - r * q.c) * inv};
-}
-// sqrt(clamp(x, min=1e-300)), with the clamp's zero gradient below the bound.
-HD D dsqrt_clamped(D x) {
-  if (!(x.v >= kTiny)) return dconst(sqrt(kTiny));
-  const double r = sqrt(x.v);
-  const double k = 0.5 / r;
-  return D{r, k * x.a, k * x.b, k * x.c};
-}
-HD D dnorm3(D x, D y, D z) { return dsqrt_clamped(x * x + y * y + z * z); }
-HD D dsin(D x) {
-  const double cs = cos(x.v);
-  return D{sin(x.v), cs * x.a, cs * x.b, cs * x.c};
-}
-HD D datan2(D y, D x) {
-  const double r2 = x.v * x.v + y.v * y.v;
-  const double k = r2 > 0.0 ? 1.0 / r2 : 0.0;
-  return D{atan2(y.v, x.v), (x.v * y.a - y.v * x.a) * k, (x.v * y.b - y.v * x.b) * k,
-           (x.v * y.c - y.v * x.c) * k};
-}
-
-struct Corner {
-  D ux, uy, uz, dist;
-};
-
-// Unit direction from the point to a cage vertex and the distance; d(v - x)/dx = -I.
-HD Corner corner(const double* verts, int64_t i, double px, double py, double pz) {
-  const D dx{verts[3 * i + 0] - px, -1.0, 0.0, 0.0};
-  const D dy{verts[3 * i + 1] - py, 0.0, -1.0, 0.0};
-  const D dz{verts[3 * i + 2] - pz, 0.0, 0.0, -1.0};
-  const D dist = dnorm3(dx, dy, dz);
-  return Corner{dx / dist, dy / dist, dz / dist, dist};
-}
-
-HD bool finite(double x) { return x - x == 0.0; }
-
-// One point's MVC weights, forward-differentiated: calls acc(i, w_i) for every corner weight (cage
-// vertex i; a vertex gets one call per face it belongs to) and sets *wsum to the weight sum W.
-// Returns 1 when the point must be recomputed in PyTorch (on a vertex or a face).
-template <class Acc>
-HD int point_weights(const double* p, const double* verts, int64_t num_v, const int64_t* faces,
-                     int64_t num_f, double scale, Acc& acc, D* wsum) {
-  const double px = p[0], py = p[1], pz = p[2];
-  // On a vertex: one-hot weights, no derivative here.
-  for (int64_t i = 0; i < num_v; ++i) {
-    const double dx = verts[3 * i] - px, dy = verts[3 * i + 1] - py, dz = verts[3 * i + 2] - pz;
-    const double d2 = dx * dx + dy * dy + dz * dz;
-    if (sqrt(d2 > kTiny ? d2 : kTiny) < kEpsVertex * scale) return 1;
-  }
-  D wsum_d = dconst(0.0);
-  for (int64_t f = 0; f < num_f; ++f) {
-    const int64_t idx[3] = {faces[3 * f], faces[3 * f + 1], faces[3 * f + 2]};
-    Corner u[3];
-    for (int k = 0; k < 3; ++k) u[k] = corner(verts, idx[k], px, py, pz);
-    D theta[3], sin_t[3];
-    for (int k = 0; k < 3; ++k) {
-      const Corner& a = u[(k + 1) % 3];
-      const Corner& b = u[(k + 2) % 3];
-      const D dn = dnorm3(a.ux - b.ux, a.uy - b.uy, a.uz - b.uz);
-      const D sm = dnorm3(a.ux + b.ux, a.uy + b.uy, a.uz + b.uz);
-      theta[k] = 2.0 * datan2(dn, sm);
-    }
-    const D h = 0.5 * (theta[0] + theta[1] + theta[2]);
-    if (kPi - h.v < kEpsFace) return 1;  // on the face: barycentric weights, handled in PyTorch
-    for (int k = 0; k < 3; ++k) sin_t[k] = dsin(theta[k]);
-    const double det = u[0].ux.v * (u[1].uy.v * u[2].uz.v - u[1].uz.v * u[2].uy.v) -
-                       u[0].uy.v * (u[1].ux.v * u[2].uz.v - u[1].uz.v * u[2].ux.v) +
-                       u[0].uz.v * (u[1].ux.v * u[2].uy.v - u[1].uy.v * u[2].ux.v);
-    const double sign = (det > 0.0) - (det < 0.0);
-    const D sin_h = dsin(h);
-    D q[3], s[3];
-    bool degenerate = false;
-    for (int k = 0; k < 3; ++k) {
-      const D den = sin_t[(k + 1) % 3] * sin_t[(k + 2) % 3];
-      if (fabs(den.v) < kEpsDegenerate) degenerate = true;
-      q[k] = 2.0 * (sin_h * dsin(h - theta[k])) / den;
-    }
-    if (degenerate) continue;  // the point lies in the face's plane, outside it: no weight
-    for (int k = 0; k < 3; ++k) {
-      const D prod = (2.0 - q[k]) * q[k];
-      if (!(prod.v > 0.0)) { degenerate = true; break; }
-      s[k] = sign * dsqrt_clamped(prod);
-      if (fabs(s[k].v) <= kEpsDegenerate) { degenerate = true; break; }
-    }
-    if (degenerate) continue;
-    for (int k = 0; k < 3; ++k) {
-      const int kp = (k + 1) % 3, km = (k + 2) % 3;
-      const D c_p = q[kp] - 1.0, c_m = q[km] - 1.0;
-      const D num = theta[k] - c_p * theta[km] - c_m * theta[kp];
-      const D w = num / (u[k].dist * sin_t[kp] * s[km]);
-      wsum_d = wsum_d + w;
-      acc(idx[k], w);
-    }
-  }
-  *wsum = wsum_d;
-  return 0;
-}
-
-// Sums of the weights times the displacement, sum_i w_i (C' - C)_i, with their gradients.
-struct DispSum {
-  const double* disp;
-  D s0, s1, s2;
-  HD_MEMBER void operator()(int64_t i, const D& w) {
-    const double* dv = disp + 3 * i;
-    s0 = s0 + dv[0] * w;
-    s1 = s1 + dv[1] * w;
-    s2 = s2 + dv[2] * w;
-  }
-};
-
-// One point: the cage map, its Jacobian and W. Returns 1 when the point must be recomputed in PyTorch.
-HD int point_map_jacobian(const double* p, const double* verts, const double* disp, int64_t num_v,
-                          const int64_t* faces, int64_t num_f, double scale, double* mapped,
-                          double* jac, double* wsum) {
-  DispSum acc{disp, dconst(0.0), dconst(0.0), dconst(0.0)};
-  D wsum_d;
-  if (point_weights(p, verts, num_v, faces, num_f, scale, acc, &wsum_d)) return 1;
-  const D safe = fabs(wsum_d.v) > kTiny ? wsum_d : dconst(1.0);
-  const D m[3] = {acc.s0 / safe, acc.s1 / safe, acc.s2 / safe};
-  int bad = 0;
-  for (int i = 0; i < 3; ++i) {
-    mapped[i] = p[i] + m[i].v;
-    jac[3 * i + 0] = (i == 0) + m[i].a;
-    jac[3 * i + 1] = (i == 1) + m[i].b;
-    jac[3 * i + 2] = (i == 2) + m[i].c;
-    bad |= !finite(mapped[i]) | !finite(jac[3 * i]) | !finite(jac[3 * i + 1]) | !finite(jac[3 * i + 2]);
-  }
-  *wsum = wsum_d.v;
-  return bad;
-}
-
-// The unnormalised weights and their gradients of one point, summed into its row of the output
-// [4, V]: row 0 the weights w_i, rows 1..3 d w_i / dx, dy, dz.
-struct WeightRows {
-  double* row;
-  int64_t num_v;
-  HD_MEMBER void operator()(int64_t i, const D& w) {
-    row[i] += w.v;
-    row[num_v + i] += w.a;
-    row[2 * num_v + i] += w.b;
-    row[3 * num_v + i] += w.c;
-  }
-};
-
-// One point: phi_i = w_i / W and its gradient into row [4, V] (row 0 phi, rows 1..3 d phi / dx, dy,
-// dz) and W. Returns 1 when the point must be recomputed in PyTorch.
-HD int point_basis(const double* p, const double* verts, int64_t num_v, const int64_t* faces,
-                   int64_t num_f, double scale, double* row, double* wsum) {
-  for (int64_t i = 0; i < 4 * num_v; ++i) row[i] = 0.0;
-  WeightRows acc{row, num_v};
-  D wsum_d;
-  if (point_weights(p, verts, num_v, faces, num_f, scale, acc, &wsum_d)) return 1;
-  const D safe = fabs(wsum_d.v) > kTiny ? wsum_d : dconst(1.0);
-  int bad = !finite(wsum_d.v);
-  for (int64_t i = 0; i < num_v; ++i) {
-    const D phi = D{row[i], row[num_v + i], row[2 * num_v + i], row[3 * num_v + i]} / safe;
-    row[i] = phi.v;
-    row[num_v + i] = phi.a;
-    row[2 * num_v + i] = phi.b;
-    row[3 * num_v + i] = phi.c;
-    bad |= !finite(phi.v) | !finite(phi.a) | !finite(phi.b) | !finite(phi.c);
-  }
-  *wsum = wsum_d.v;
-  return bad;
-}
-
-
-// ---- cage learning: phi and its vector-Jacobian product with respect to the cage vertices ----
-
 // A dual number with N tangents.
 template <int N>
 struct DN {
@@ -349,7 +164,8 @@ HD T nnorm3(const T& x, const T& y, const T& z) {
   return nsqrt_clamped(x * x + y * y + z * z);
 }
 
-// The difference v_k - x of a face's corner k, as a plain number or with tangent 3k + c.
+// The difference v_k - x of a face's corner k, as a plain number or with tangent 3k + c (the
+// coordinates of the face's vertices).
 template <class T>
 struct Seed;
 template <>
@@ -367,21 +183,27 @@ struct Seed<DN<N>> {
 
 constexpr int kRegular = 0, kOnFace = 1, kNoWeight = 2;
 
-// One face's corner weights w[3] for the point p (the formula, guards and order of operations of
-// mvc_unnormalised in cagegs_ns/ops/mvc.py). Returns kRegular (w set), kOnFace (pi - h < eps) or
+// One face's corner weights w[3] from the differences v_k - x of its corners to the point (the
+// formula, guards and order of operations of mvc_unnormalised in cagegs_ns/ops/mvc.py). Returns kRegular (w set), kOnFace (pi - h < eps) or
 // kNoWeight (the point lies in the face's plane outside it, or a denominator vanishes).
 template <class T>
-HD int face_corner_weights(const double* p, const double* verts, const int64_t* idx, T* w) {
-  T ux[3], uy[3], uz[3], dist[3];
+HD void vertex_diffs(const double* p, const double* verts, const int64_t* idx, T* dx, T* dy, T* dz) {
   for (int k = 0; k < 3; ++k) {
     const double* v = verts + 3 * idx[k];
-    const T dx = Seed<T>::at(v[0] - p[0], k, 0);
-    const T dy = Seed<T>::at(v[1] - p[1], k, 1);
-    const T dz = Seed<T>::at(v[2] - p[2], k, 2);
-    dist[k] = nnorm3(dx, dy, dz);
-    ux[k] = dx / dist[k];
-    uy[k] = dy / dist[k];
-    uz[k] = dz / dist[k];
+    dx[k] = Seed<T>::at(v[0] - p[0], k, 0);
+    dy[k] = Seed<T>::at(v[1] - p[1], k, 1);
+    dz[k] = Seed<T>::at(v[2] - p[2], k, 2);
+  }
+}
+
+template <class T>
+HD int face_corner_weights(const T* dx, const T* dy, const T* dz, T* w) {
+  T ux[3], uy[3], uz[3], dist[3];
+  for (int k = 0; k < 3; ++k) {
+    dist[k] = nnorm3(dx[k], dy[k], dz[k]);
+    ux[k] = dx[k] / dist[k];
+    uy[k] = dy[k] / dist[k];
+    uz[k] = dz[k] / dist[k];
   }
   T theta[3], sin_t[3];
   for (int k = 0; k < 3; ++k) {
@@ -419,17 +241,10 @@ HD int face_corner_weights(const double* p, const double* verts, const int64_t* 
   return kRegular;
 }
 
-// Barycentric weights b[3] of the point on a face, from the sub-triangle areas (the PyTorch path's
-// face snapping).
+// Barycentric weights b[3] of the point on a face, from the differences of its corners to the
+// point and the sub-triangle areas (the PyTorch path's face snapping).
 template <class T>
-HD void face_barycentric(const double* p, const double* verts, const int64_t* idx, T* b) {
-  T dx[3], dy[3], dz[3];
-  for (int k = 0; k < 3; ++k) {
-    const double* v = verts + 3 * idx[k];
-    dx[k] = Seed<T>::at(v[0] - p[0], k, 0);
-    dy[k] = Seed<T>::at(v[1] - p[1], k, 1);
-    dz[k] = Seed<T>::at(v[2] - p[2], k, 2);
-  }
+HD void face_barycentric(const T* dx, const T* dy, const T* dz, T* b) {
   T area[3];
   for (int k = 0; k < 3; ++k) {
     const int a = (k + 1) % 3, c = (k + 2) % 3;
@@ -443,12 +258,131 @@ HD void face_barycentric(const double* p, const double* verts, const int64_t* id
   for (int k = 0; k < 3; ++k) b[k] = area[k] / total;
 }
 
+// Three tangents: the derivative with respect to the point x (the exact Jacobian's kernel).
+using D = DN<3>;
+
+HD D dvar(double v, double a, double b, double c) {
+  D r;
+  r.v = v;
+  r.d[0] = a;
+  r.d[1] = b;
+  r.d[2] = c;
+  return r;
+}
+
+HD bool finite(double x) { return x - x == 0.0; }
+
+// One point's MVC weights, forward-differentiated: calls acc(i, w_i) for every corner weight (cage
+// vertex i; a vertex gets one call per face it belongs to) and sets *wsum to the weight sum W.
+// Returns 1 when the point must be recomputed in PyTorch (on a vertex or a face).
+template <class Acc>
+HD int point_weights(const double* p, const double* verts, int64_t num_v, const int64_t* faces,
+                     int64_t num_f, double scale, Acc& acc, D* wsum) {
+  const double px = p[0], py = p[1], pz = p[2];
+  // On a vertex: one-hot weights, no derivative here.
+  for (int64_t i = 0; i < num_v; ++i) {
+    const double dx = verts[3 * i] - px, dy = verts[3 * i + 1] - py, dz = verts[3 * i + 2] - pz;
+    const double d2 = dx * dx + dy * dy + dz * dz;
+    if (sqrt(d2 > kTiny ? d2 : kTiny) < kEpsVertex * scale) return 1;
+  }
+  D wsum_d = nconst<3>(0.0);
+  for (int64_t f = 0; f < num_f; ++f) {
+    const int64_t idx[3] = {faces[3 * f], faces[3 * f + 1], faces[3 * f + 2]};
+    D dx[3], dy[3], dz[3], w[3];
+    for (int k = 0; k < 3; ++k) {  // d(v - x)/dx = -I
+      const double* v = verts + 3 * idx[k];
+      dx[k] = dvar(v[0] - px, -1.0, 0.0, 0.0);
+      dy[k] = dvar(v[1] - py, 0.0, -1.0, 0.0);
+      dz[k] = dvar(v[2] - pz, 0.0, 0.0, -1.0);
+    }
+    const int status = face_corner_weights(dx, dy, dz, w);
+    if (status == kOnFace) return 1;  // on the face: barycentric weights, handled in PyTorch
+    if (status == kNoWeight) continue;  // in the face's plane, outside it: no weight
+    for (int k = 0; k < 3; ++k) {
+      wsum_d = wsum_d + w[k];
+      acc(idx[k], w[k]);
+    }
+  }
+  *wsum = wsum_d;
+  return 0;
+}
+
+// Sums of the weights times the displacement, sum_i w_i (C' - C)_i, with their gradients.
+struct DispSum {
+  const double* disp;
+  D s0, s1, s2;
+  HD_MEMBER void operator()(int64_t i, const D& w) {
+    const double* dv = disp + 3 * i;
+    s0 = s0 + dv[0] * w;
+    s1 = s1 + dv[1] * w;
+    s2 = s2 + dv[2] * w;
+  }
+};
+
+// One point: the cage map, its Jacobian and W. Returns 1 when the point must be recomputed in PyTorch.
+HD int point_map_jacobian(const double* p, const double* verts, const double* disp, int64_t num_v,
+                          const int64_t* faces, int64_t num_f, double scale, double* mapped,
+                          double* jac, double* wsum) {
+  DispSum acc{disp, nconst<3>(0.0), nconst<3>(0.0), nconst<3>(0.0)};
+  D wsum_d;
+  if (point_weights(p, verts, num_v, faces, num_f, scale, acc, &wsum_d)) return 1;
+  const D safe = fabs(wsum_d.v) > kTiny ? wsum_d : nconst<3>(1.0);
+  const D m[3] = {acc.s0 / safe, acc.s1 / safe, acc.s2 / safe};
+  int bad = 0;
+  for (int i = 0; i < 3; ++i) {
+    mapped[i] = p[i] + m[i].v;
+    jac[3 * i + 0] = (i == 0) + m[i].d[0];
+    jac[3 * i + 1] = (i == 1) + m[i].d[1];
+    jac[3 * i + 2] = (i == 2) + m[i].d[2];
+    bad |= !finite(mapped[i]) | !finite(jac[3 * i]) | !finite(jac[3 * i + 1]) | !finite(jac[3 * i + 2]);
+  }
+  *wsum = wsum_d.v;
+  return bad;
+}
+
+// The unnormalised weights and their gradients of one point, summed into its row of the output
+// [4, V]: row 0 the weights w_i, rows 1..3 d w_i / dx, dy, dz.
+struct WeightRows {
+  double* row;
+  int64_t num_v;
+  HD_MEMBER void operator()(int64_t i, const D& w) {
+    row[i] += w.v;
+    row[num_v + i] += w.d[0];
+    row[2 * num_v + i] += w.d[1];
+    row[3 * num_v + i] += w.d[2];
+  }
+};
+
+// One point: phi_i = w_i / W and its gradient into row [4, V] (row 0 phi, rows 1..3 d phi / dx, dy,
+// dz) and W. Returns 1 when the point must be recomputed in PyTorch.
+HD int point_basis(const double* p, const double* verts, int64_t num_v, const int64_t* faces,
+                   int64_t num_f, double scale, double* row, double* wsum) {
+  for (int64_t i = 0; i < 4 * num_v; ++i) row[i] = 0.0;
+  WeightRows acc{row, num_v};
+  D wsum_d;
+  if (point_weights(p, verts, num_v, faces, num_f, scale, acc, &wsum_d)) return 1;
+  const D safe = fabs(wsum_d.v) > kTiny ? wsum_d : nconst<3>(1.0);
+  int bad = !finite(wsum_d.v);
+  for (int64_t i = 0; i < num_v; ++i) {
+    const D phi = dvar(row[i], row[num_v + i], row[2 * num_v + i], row[3 * num_v + i]) / safe;
+    row[i] = phi.v;
+    row[num_v + i] = phi.d[0];
+    row[2 * num_v + i] = phi.d[1];
+    row[3 * num_v + i] = phi.d[2];
+    bad |= !finite(phi.v) | !finite(phi.d[0]) | !finite(phi.d[1]) | !finite(phi.d[2]);
+  }
+  *wsum = wsum_d.v;
+  return bad;
+}
+
+
 // Forward, one point-face pair: the face's corner weights into wf[3] and its status.
 HD void pair_weights(const double* points, const double* verts, const int64_t* faces, int64_t num_f,
                      int64_t pair, double* wf, uint8_t* status) {
   const int64_t p = pair / num_f, f = pair % num_f;
-  double w[3] = {0.0, 0.0, 0.0};
-  const int st = face_corner_weights<double>(points + 3 * p, verts, faces + 3 * f, w);
+  double dx[3], dy[3], dz[3], w[3] = {0.0, 0.0, 0.0};
+  vertex_diffs(points + 3 * p, verts, faces + 3 * f, dx, dy, dz);
+  const int st = face_corner_weights(dx, dy, dz, w);
   for (int k = 0; k < 3; ++k) wf[3 * pair + k] = st == kRegular ? w[k] : 0.0;
   status[pair] = (uint8_t)st;
 }
@@ -491,8 +425,9 @@ HD void point_phi(const double* points, const double* verts, int64_t num_v, cons
     for (int64_t f = 0; f < num_f && first < 0; ++f)
       if (status[num_f * p + f] == kOnFace) first = f;
     if (first >= 0) {
-      double b[3];
-      face_barycentric<double>(x, verts, faces + 3 * first, b);
+      double dx[3], dy[3], dz[3], b[3];
+      vertex_diffs(x, verts, faces + 3 * first, dx, dy, dz);
+      face_barycentric(dx, dy, dz, b);
       for (int k = 0; k < 3; ++k) row[faces[3 * first + k]] = b[k];
       m = (int32_t)first;
     } else {
@@ -533,10 +468,11 @@ HD void pair_weights_vjp(const double* points, const double* verts, int64_t num_
   const double inv = normalised ? 1.0 / wraw[p] : 1.0;
   double gw[3];
   for (int k = 0; k < 3; ++k) gw[k] = (g[idx[k]] - dot) * inv;
-  DN<9> w[3];
+  DN<9> dx[3], dy[3], dz[3], w[3];
+  vertex_diffs(points + 3 * p, verts, idx, dx, dy, dz);
   if (m >= 0) {
-    face_barycentric<DN<9>>(points + 3 * p, verts, idx, w);
-  } else if (face_corner_weights<DN<9>>(points + 3 * p, verts, idx, w) != kRegular) {
+    face_barycentric(dx, dy, dz, w);
+  } else if (face_corner_weights(dx, dy, dz, w) != kRegular) {
     return;
   }
   for (int k = 0; k < 3; ++k)
