@@ -58,27 +58,25 @@ _ARGTYPES = [
     ctypes.c_void_p,  # flag
 ]
 
-_BASIS_ARGTYPES = [
+_CAGE_ARGTYPES = [
     ctypes.c_void_p,  # points
     ctypes.c_int64,  # num_p
     ctypes.c_void_p,  # verts
     ctypes.c_int64,  # num_v
     ctypes.c_void_p,  # faces
     ctypes.c_int64,  # num_f
+]
+"""The leading arguments of the entry points that take points and a cage (all but the Jacobian's,
+which has the displacement between the vertices and their count)."""
+
+_BASIS_ARGTYPES = _CAGE_ARGTYPES + [
     ctypes.c_double,  # scale
     ctypes.c_void_p,  # basis
     ctypes.c_void_p,  # wsum
     ctypes.c_void_p,  # flag
 ]
 
-
-_PHI_ARGTYPES = [
-    ctypes.c_void_p,  # points
-    ctypes.c_int64,  # num_p
-    ctypes.c_void_p,  # verts
-    ctypes.c_int64,  # num_v
-    ctypes.c_void_p,  # faces
-    ctypes.c_int64,  # num_f
+_PHI_ARGTYPES = _CAGE_ARGTYPES + [
     ctypes.c_void_p,  # wf (scratch [P, F, 3])
     ctypes.c_void_p,  # status (scratch [P, F])
     ctypes.c_void_p,  # phi
@@ -87,13 +85,7 @@ _PHI_ARGTYPES = [
     ctypes.c_void_p,  # mode
 ]
 
-_PHI_VJP_ARGTYPES = [
-    ctypes.c_void_p,  # points
-    ctypes.c_int64,  # num_p
-    ctypes.c_void_p,  # verts
-    ctypes.c_int64,  # num_v
-    ctypes.c_void_p,  # faces
-    ctypes.c_int64,  # num_f
+_PHI_VJP_ARGTYPES = _CAGE_ARGTYPES + [
     ctypes.c_void_p,  # phi
     ctypes.c_void_p,  # wraw
     ctypes.c_void_p,  # mode
@@ -243,14 +235,14 @@ def _build(key: str) -> ctypes.CDLL:
     tail = [ctypes.c_int] if key == "cpu" else [ctypes.c_void_p, ctypes.c_int]
     suffix = "cpu" if key == "cpu" else "cuda"
     entry_points = (
-        ("jacobian", _ARGTYPES),
-        ("basis", _BASIS_ARGTYPES),
-        ("phi", _PHI_ARGTYPES),
-        ("phi_vjp", _PHI_VJP_ARGTYPES),
+        ("mvc_jacobian", _ARGTYPES),
+        ("mvc_basis", _BASIS_ARGTYPES),
+        ("mvc_phi", _PHI_ARGTYPES),
+        ("mvc_phi_vjp", _PHI_VJP_ARGTYPES),
         ("patch_terms", _PATCH_ARGTYPES),
     )
     for name, argtypes in entry_points:
-        fn = getattr(lib, _symbol(name, suffix))
+        fn = getattr(lib, f"cagegs_{name}_{suffix}")
         fn.argtypes = argtypes + tail
         fn.restype = ctypes.c_int
     return lib
@@ -311,21 +303,26 @@ def use_kernel(backend: str, device: torch.device | str) -> bool:
     return backend == "auto" and available(device)
 
 
-def _symbol(name: str, suffix: str) -> str:
-    """The C name of entry point ``name`` for ``suffix`` (``cpu`` or ``cuda``)."""
-    return f"cagegs_{name}_{suffix}" if name == "patch_terms" else f"cagegs_mvc_{name}_{suffix}"
-
-
 def _launch(lib: ctypes.CDLL, name: str, args: list, device: torch.device) -> None:
-    """Calls entry point ``name`` (on CUDA on the current stream)."""
+    """Calls entry point ``cagegs_<name>_<cpu|cuda>`` (on CUDA on the current stream)."""
     if device.type == "cuda":
         with torch.cuda.device(device):
             stream = torch.cuda.current_stream(device).cuda_stream
-            code = getattr(lib, _symbol(name, "cuda"))(*args, ctypes.c_void_p(stream), device.index or 0)
+            code = getattr(lib, f"cagegs_{name}_cuda")(*args, ctypes.c_void_p(stream), device.index or 0)
         if code != 0:
             raise RuntimeError(f"fused {name} kernel launch failed (cudaError {code})")
-    elif getattr(lib, _symbol(name, "cpu"))(*args, torch.get_num_threads()) != 0:
+    elif getattr(lib, f"cagegs_{name}_cpu")(*args, torch.get_num_threads()) != 0:
         raise RuntimeError(f"fused {name} kernel could not start its threads")
+
+
+def _cage_inputs(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Points, cage vertices (float64) and faces (int64) as the kernels read them: detached,
+    contiguous, on the points' device."""
+    device = points.device
+    pts = points.detach().to(torch.float64).contiguous()
+    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    return pts, vs, fc
 
 
 def map_and_jacobian(
@@ -345,10 +342,8 @@ def map_and_jacobian(
     """
     device = points.device
     lib = load(device)
-    pts = points.detach().to(torch.float64).contiguous()
-    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
+    pts, vs, fc = _cage_inputs(points, verts, faces)
     dv = disp.detach().to(device=device, dtype=torch.float64).contiguous()
-    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
     num = pts.shape[0]
     mapped = torch.empty(num, 3, dtype=torch.float64, device=device)
     jac = torch.empty(num, 3, 3, dtype=torch.float64, device=device)
@@ -358,7 +353,7 @@ def map_and_jacobian(
         pts.data_ptr(), num, vs.data_ptr(), dv.data_ptr(), vs.shape[0], fc.data_ptr(), fc.shape[0],
         float(scale), mapped.data_ptr(), jac.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
     ]  # fmt: skip
-    _launch(lib, "jacobian", args, device)
+    _launch(lib, "mvc_jacobian", args, device)
     return mapped, jac, wsum, flag.bool()
 
 
@@ -379,9 +374,7 @@ def basis(points: Tensor, verts: Tensor, faces: Tensor, scale: float) -> tuple[T
     """
     device = points.device
     lib = load(device)
-    pts = points.detach().to(torch.float64).contiguous()
-    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
-    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    pts, vs, fc = _cage_inputs(points, verts, faces)
     num, num_v = pts.shape[0], vs.shape[0]
     out = torch.empty(num, 4, num_v, dtype=torch.float64, device=device)
     wsum = torch.empty(num, dtype=torch.float64, device=device)
@@ -390,7 +383,7 @@ def basis(points: Tensor, verts: Tensor, faces: Tensor, scale: float) -> tuple[T
         pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), fc.shape[0], float(scale),
         out.data_ptr(), wsum.data_ptr(), flag.data_ptr(),
     ]  # fmt: skip
-    _launch(lib, "basis", args, device)
+    _launch(lib, "mvc_basis", args, device)
     return out, wsum, flag.bool()
 
 
@@ -409,9 +402,7 @@ def phi(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, T
     """
     device = points.device
     lib = load(device)
-    pts = points.detach().to(torch.float64).contiguous()
-    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
-    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    pts, vs, fc = _cage_inputs(points, verts, faces)
     num, num_v, num_f = pts.shape[0], vs.shape[0], fc.shape[0]
     wf = torch.empty(num, num_f, 3, dtype=torch.float64, device=device)
     status = torch.empty(num, num_f, dtype=torch.uint8, device=device)
@@ -423,7 +414,7 @@ def phi(points: Tensor, verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, T
         pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), num_f, wf.data_ptr(), status.data_ptr(),
         out.data_ptr(), wsum.data_ptr(), wraw.data_ptr(), mode.data_ptr(),
     ]  # fmt: skip
-    _launch(lib, "phi", args, device)
+    _launch(lib, "mvc_phi", args, device)
     return out, wsum, wraw, mode
 
 
@@ -435,9 +426,7 @@ def phi_vjp(
     kernel writes nine partial derivatives, which are summed in a fixed order."""
     device = points.device
     lib = load(device)
-    pts = points.detach().to(torch.float64).contiguous()
-    vs = verts.detach().to(device=device, dtype=torch.float64).contiguous()
-    fc = faces.detach().to(device=device, dtype=torch.int64).contiguous()
+    pts, vs, fc = _cage_inputs(points, verts, faces)
     num, num_v, num_f = pts.shape[0], vs.shape[0], fc.shape[0]
     g = grad_phi.detach().to(torch.float64).contiguous()
     gpair = torch.empty(num, num_f, 9, dtype=torch.float64, device=device)
@@ -445,7 +434,7 @@ def phi_vjp(
         pts.data_ptr(), num, vs.data_ptr(), num_v, fc.data_ptr(), num_f, phi_.data_ptr(), wraw.data_ptr(),
         mode.data_ptr(), g.data_ptr(), gpair.data_ptr(),
     ]  # fmt: skip
-    _launch(lib, "phi_vjp", args, device)
+    _launch(lib, "mvc_phi_vjp", args, device)
     per_corner = gpair.sum(0).reshape(num_f * 3, 3)  # [(face, corner), xyz]
     incidence = fc.reshape(-1)[:, None] == torch.arange(num_v, device=device)[None, :]
     return incidence.to(torch.float64).T @ per_corner
