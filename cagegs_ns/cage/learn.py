@@ -390,25 +390,22 @@ def _loss_terms(
     def weight(w: float) -> float:
         return L.ramp_weight(w, progress) if cfg.ramp_shape_losses else w
 
-    if (cfg.normal_weight > 0 or cfg.p2f_weight > 0) and fused_kernels_on():
+    if cfg.normal_weight > 0 or cfg.p2f_weight > 0:
         if patches is None:
             patches = L.source_patches(xs, cfg.knn)
-        normal_terms, p2f_terms = L.fused_patch_terms(patches, deformed, normals)
-        if cfg.normal_weight > 0:
-            terms["normal"] = weight(cfg.normal_weight) * normal_terms.mean()
-        if cfg.p2f_weight > 0:
-            terms["p2f"] = weight(cfg.p2f_weight) * p2f_terms.mean()
-    elif cfg.normal_weight > 0 or cfg.p2f_weight > 0:
-        if patches is None:
-            patches = L.source_patches(xs, cfg.knn)
-        geometry = L.deformed_patches(patches, deformed)
-        if cfg.normal_weight > 0:
+        if fused_kernels_on():  # both terms in one kernel
+            normal, p2f = (t.mean() for t in L.fused_patch_terms(patches, deformed, normals))
+        else:
+            geometry = L.deformed_patches(patches, deformed)
             ref = patches if normals is None else replace(patches, normals=normals)
-            terms["normal"] = weight(cfg.normal_weight) * L.normal_loss(ref, deformed, geometry)
-        if cfg.p2f_weight > 0:
-            terms["p2f"] = weight(cfg.p2f_weight) * L.point_to_surface_loss(
-                patches, deformed, geometry=geometry
+            normal = L.normal_loss(ref, deformed, geometry) if cfg.normal_weight > 0 else None
+            p2f = (
+                L.point_to_surface_loss(patches, deformed, geometry=geometry) if cfg.p2f_weight > 0 else None
             )
+        if cfg.normal_weight > 0:
+            terms["normal"] = weight(cfg.normal_weight) * normal
+        if cfg.p2f_weight > 0:
+            terms["p2f"] = weight(cfg.p2f_weight) * p2f
     if cfg.symmetry is not None and cfg.symmetry_weight > 0:
         sym = L.symmetry_loss(deformed, cfg.symmetry)
         if not frozen:
@@ -597,14 +594,11 @@ class _GraphAdam(_CpuAdam):
         parameter's learning rate its group's device tensor): per element the same operations as
         torch's per-group passes, in a quarter of the launches for the network's four groups."""
         beta1, beta2 = self.betas
-        params, lrs = [], []
-        for group in self.param_groups:
-            for p in group["params"]:
-                if p.grad is not None:
-                    params.append(p)
-                    lrs.append(group["lr"])
-        if not params:
+        with_grads = list(self._with_grads())
+        if not with_grads:
             return
+        lrs = [lr for lr, _ in with_grads]
+        params = [p for _, p in with_grads]
         states = [self.state[p] for p in params]
         grads = [p.grad for p in params]
         exp_avgs = [s["exp_avg"] for s in states]
@@ -716,8 +710,187 @@ def learn_cages(
     fused = _use_fused_kernel(cfg, device)
     laps.lap("setup.kernel")
     with fused_kernels(fused):
-        return _learn(cfg, t0, laps, phases, src, tgt, s_center, s_scale, t_center, t_scale,
-                      source_normals, progress, seed, keep_target_scale, fused)  # fmt: skip
+        template = resolve_template(cfg.template).to(device)
+        c0 = fit_template(template, src, cfg.margin, anisotropic=cfg.anisotropic_template).to(device)
+        faces = c0.faces.to(device)
+        laps.lap("setup.template")
+
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        fork_devices = [device] if device.type == "cuda" else []
+        with torch.random.fork_rng(devices=fork_devices):
+            torch.manual_seed(seed)
+            net = CageNetwork(c0.verts, cfg.bottleneck).to(device)
+        laps.lap("setup.network")
+
+        groups = [
+            {"params": list(net.encoder.parameters()), "lr": cfg.lr, "name": "encoder"},
+            {"params": list(net.merger.parameters()), "lr": cfg.lr, "name": "merger"},
+            {"params": list(net.deform_decoder.parameters()), "lr": cfg.lr, "name": "deform"},
+            {
+                "params": list(net.source_decoder.parameters()),
+                "lr": cfg.lr * cfg.source_cage_lr_factor,
+                "name": "source",
+            },
+        ]
+        base_lrs = [g["lr"] for g in groups]
+        use_graph = bool(cfg.cuda_graph) and device.type == "cuda"
+        optim = _adam(groups, use_graph, device)
+        laps.lap("setup.optimizer")
+        learn_source = cfg.source_cage_lr_factor > 0
+        warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
+
+        # Per-step source subsets come from a pool of 8 batches; while the source cage is frozen
+        # (warm-up) it is exactly C0, so the pool's coordinates are computed once.
+        pool_size = min(src.shape[0], 8 * cfg.batch_size)
+        pool_idx = _subset(src.shape[0], pool_size, gen, device)
+        pool = src[pool_idx]
+        pool_normals = None if source_normals is None else source_normals[pool_idx]
+        # The encoder sees one fixed subset of each set, so the network is a deterministic function
+        # of its weights and the cages returned are exactly the ones that were optimised.
+        enc_src = src[_subset(src.shape[0], cfg.encoder_points, gen, device)]
+        enc_tgt = tgt[_subset(tgt.shape[0], cfg.encoder_points, gen, device)]
+        batches_s, batches_t = _draw_batches(
+            cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
+        )
+        laps.lap("setup.subsets")
+        phi_pool = None
+        if warmup_steps > 0:
+            phi_pool, _ = mean_value_coordinates_chunked(pool, c0.verts, faces, chunk_elements=1 << 19)
+        laps.lap("setup.mvc_pool")
+        patches = _stage_patches(cfg, pool, batches_s, use_graph)
+        laps.lap("setup.patches")
+        t_setup = time.perf_counter() - t0
+
+        history: list[dict[str, float]] = []
+        t1 = time.perf_counter()
+        inputs = {  # the step's inputs (a captured step reads them from these very tensors)
+            "bi": torch.zeros(min(cfg.batch_size, pool.shape[0]), dtype=torch.long, device=device),
+            "ti": torch.zeros(min(cfg.batch_size, tgt.shape[0]), dtype=torch.long, device=device),
+            "ramp": torch.zeros((), dtype=torch.float64, device=device),
+            **_patch_inputs(patches),
+        }
+        names: dict[bool, list[str]] = {}
+
+        def network_step(frozen: bool):
+            def step(inp: dict[str, Tensor]) -> Tensor:
+                bi = inp["bi"]
+                xs, xt = pool[bi], tgt[inp["ti"]]
+                ns = None if pool_normals is None else pool_normals[bi]
+                cage_src, cage_dst = net(enc_src, enc_tgt)
+                if frozen and phi_pool is not None:
+                    phi = phi_pool[bi]
+                else:
+                    phi, _ = mean_value_coordinates(xs, cage_src, faces)
+                terms = _loss_terms(
+                    cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, inp["ramp"], ns, _step_patches(inp)
+                )
+                names[frozen] = list(terms)
+                values = torch.stack([v.to(torch.float64) for v in terms.values()])
+                total = values.sum()
+                total.backward()
+                if cfg.grad_clip_value is not None:
+                    torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
+                optim.step()
+                return torch.cat([values, total[None]]).detach()
+
+            return step
+
+        def zero_grad() -> None:
+            optim.zero_grad(set_to_none=True)
+
+        stages: list[_Stepper] = []  # every stage's stepper, for the report
+        steppers = {
+            frozen: _Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
+            for frozen in (True, False)
+        }
+        with _progress_bar(progress) as bar, L.sync_free_3x3(use_graph):
+            task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
+            log = _LossLog(history, bar, task)
+            for step in range(cfg.num_steps):
+                _adapt(device, step)
+                frac = step / max(1, cfg.num_steps)
+                decay = _lr_decay(cfg, frac)
+                frozen = step < warmup_steps
+                for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
+                    _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
+                if step == warmup_steps and True in steppers:
+                    steppers[True].release()  # frees the warm-up graph
+                values = {
+                    "bi": batches_s[step],
+                    "ti": batches_t[step],
+                    "ramp": frac,
+                    **_patch_values(patches, step),
+                }
+                vals = steppers[frozen](values)
+                log.add(names[frozen], vals)
+            log.flush()
+            for frozen, stepper in steppers.items():
+                stepper.release()
+                stages.append(stepper)
+                for key, sec in stepper.seconds.items():
+                    phases[f"{'warmup' if frozen else 'network'}.{key}"] = sec
+            with torch.no_grad():
+                cage_src, cage_dst = net(enc_src, enc_tgt)
+                cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
+            t_network = time.perf_counter() - t1
+            if cfg.refine_steps > 0:
+                refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
+                cage_dst, refine_stepper = _refine_deformed_cage(
+                    cfg,
+                    pool,
+                    pool_normals,
+                    tgt,
+                    cage_src,
+                    cage_dst,
+                    faces,
+                    gen,
+                    refine_log,
+                    use_graph,
+                    phases,
+                )
+                stages += [refine_stepper] if refine_stepper is not None else []
+                for key, sec in (refine_stepper.seconds if refine_stepper is not None else {}).items():
+                    phases[f"refine.{key}"] = sec
+        t_learn = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        with torch.no_grad():
+            ei = _subset(src.shape[0], cfg.eval_samples, gen, device)
+            ej = _subset(tgt.shape[0], cfg.eval_samples, gen, device)
+            phi_e, w_e = mean_value_coordinates_chunked(src[ei], cage_src, faces, chunk_elements=1 << 19)
+            before = float(chamfer_distance(src[ei], tgt[ej]))
+            after = float(chamfer_distance(phi_e @ cage_dst, tgt[ej]))
+            outside = float((w_e <= 0).to(torch.float64).mean())
+        t_eval = time.perf_counter() - t2
+
+        dst_center, dst_scale = s_center, (t_scale if keep_target_scale else s_scale)
+        world_src = Cage(cage_src * s_scale + s_center, faces)
+        world_dst = Cage(cage_dst * dst_scale + dst_center, faces)
+        cfg_dict = {**asdict(cfg), "seed": int(seed), "keep_target_scale": bool(keep_target_scale)}
+        return LearnedCages(
+            cage_src=world_src,
+            cage_dst=world_dst,
+            losses=history,
+            chamfer_before=before,
+            chamfer_after=after,
+            timings={
+                "setup": t_setup,
+                "learn": t_learn,
+                "eval": t_eval,
+                "total": time.perf_counter() - t0,
+                "refine": t_learn - t_network,
+                "per_step": t_network / max(1, cfg.num_steps),
+                **phases,
+            },
+            cuda_graph=any(st.replayed for st in stages) and not any(st.failed for st in stages),
+            source_center=s_center,
+            source_scale=s_scale,
+            target_center=t_center,
+            target_scale=t_scale,
+            outside_fraction=outside if math.isfinite(outside) else 1.0,
+            config=cfg_dict,
+            fused_kernels=fused,
+        )
 
 
 def _use_fused_kernel(cfg: CageLearnConfig, device: torch.device) -> bool:
@@ -729,196 +902,3 @@ def _use_fused_kernel(cfg: CageLearnConfig, device: torch.device) -> bool:
     from cagegs_ns.ops import native
 
     return native.available(device)
-
-
-def _learn(
-    cfg: CageLearnConfig,
-    t0: float,
-    laps: _Lap,
-    phases: dict[str, float],
-    src: Tensor,
-    tgt: Tensor,
-    s_center: Tensor,
-    s_scale: Tensor,
-    t_center: Tensor,
-    t_scale: Tensor,
-    source_normals: Tensor | None,
-    progress: bool,
-    seed: int,
-    keep_target_scale: bool,
-    fused: bool,
-) -> LearnedCages:
-    """:func:`learn_cages` from the normalised sets on (inside the fused-kernel context it chose)."""
-    device = src.device
-
-    template = resolve_template(cfg.template).to(device)
-    c0 = fit_template(template, src, cfg.margin, anisotropic=cfg.anisotropic_template).to(device)
-    faces = c0.faces.to(device)
-    laps.lap("setup.template")
-
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    fork_devices = [device] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=fork_devices):
-        torch.manual_seed(seed)
-        net = CageNetwork(c0.verts, cfg.bottleneck).to(device)
-    laps.lap("setup.network")
-
-    groups = [
-        {"params": list(net.encoder.parameters()), "lr": cfg.lr, "name": "encoder"},
-        {"params": list(net.merger.parameters()), "lr": cfg.lr, "name": "merger"},
-        {"params": list(net.deform_decoder.parameters()), "lr": cfg.lr, "name": "deform"},
-        {
-            "params": list(net.source_decoder.parameters()),
-            "lr": cfg.lr * cfg.source_cage_lr_factor,
-            "name": "source",
-        },
-    ]
-    base_lrs = [g["lr"] for g in groups]
-    use_graph = bool(cfg.cuda_graph) and device.type == "cuda"
-    optim = _adam(groups, use_graph, device)
-    laps.lap("setup.optimizer")
-    learn_source = cfg.source_cage_lr_factor > 0
-    warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
-
-    # Per-step source subsets come from a pool of 8 batches; while the source cage is frozen
-    # (warm-up) it is exactly C0, so the pool's coordinates are computed once.
-    pool_size = min(src.shape[0], 8 * cfg.batch_size)
-    pool_idx = _subset(src.shape[0], pool_size, gen, device)
-    pool = src[pool_idx]
-    pool_normals = None if source_normals is None else source_normals[pool_idx]
-    # The encoder sees one fixed subset of each set, so the network is a deterministic function
-    # of its weights and the cages returned are exactly the ones that were optimised.
-    enc_src = src[_subset(src.shape[0], cfg.encoder_points, gen, device)]
-    enc_tgt = tgt[_subset(tgt.shape[0], cfg.encoder_points, gen, device)]
-    batches_s, batches_t = _draw_batches(
-        cfg.num_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
-    )
-    laps.lap("setup.subsets")
-    phi_pool = None
-    if warmup_steps > 0:
-        phi_pool, _ = mean_value_coordinates_chunked(pool, c0.verts, faces, chunk_elements=1 << 19)
-    laps.lap("setup.mvc_pool")
-    patches = _stage_patches(cfg, pool, batches_s, use_graph)
-    laps.lap("setup.patches")
-    t_setup = time.perf_counter() - t0
-
-    history: list[dict[str, float]] = []
-    t1 = time.perf_counter()
-    inputs = {  # the step's inputs (a captured step reads them from these very tensors)
-        "bi": torch.zeros(min(cfg.batch_size, pool.shape[0]), dtype=torch.long, device=device),
-        "ti": torch.zeros(min(cfg.batch_size, tgt.shape[0]), dtype=torch.long, device=device),
-        "ramp": torch.zeros((), dtype=torch.float64, device=device),
-        **_patch_inputs(patches),
-    }
-    names: dict[bool, list[str]] = {}
-
-    def network_step(frozen: bool):
-        def step(inp: dict[str, Tensor]) -> Tensor:
-            bi = inp["bi"]
-            xs, xt = pool[bi], tgt[inp["ti"]]
-            ns = None if pool_normals is None else pool_normals[bi]
-            cage_src, cage_dst = net(enc_src, enc_tgt)
-            if frozen and phi_pool is not None:
-                phi = phi_pool[bi]
-            else:
-                phi, _ = mean_value_coordinates(xs, cage_src, faces)
-            terms = _loss_terms(
-                cfg, xs, xt, phi, cage_src, cage_dst, faces, frozen, inp["ramp"], ns, _step_patches(inp)
-            )
-            names[frozen] = list(terms)
-            values = torch.stack([v.to(torch.float64) for v in terms.values()])
-            total = values.sum()
-            total.backward()
-            if cfg.grad_clip_value is not None:
-                torch.nn.utils.clip_grad_value_(net.parameters(), cfg.grad_clip_value)
-            optim.step()
-            return torch.cat([values, total[None]]).detach()
-
-        return step
-
-    def zero_grad() -> None:
-        optim.zero_grad(set_to_none=True)
-
-    stages: list[_Stepper] = []  # every stage's stepper, for the report
-    steppers = {
-        frozen: _Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
-        for frozen in (True, False)
-    }
-    with _progress_bar(progress) as bar, L.sync_free_3x3(use_graph):
-        task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
-        log = _LossLog(history, bar, task)
-        for step in range(cfg.num_steps):
-            _adapt(device, step)
-            frac = step / max(1, cfg.num_steps)
-            decay = _lr_decay(cfg, frac)
-            frozen = step < warmup_steps
-            for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
-                _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
-            if step == warmup_steps and True in steppers:
-                steppers[True].release()  # frees the warm-up graph
-            values = {
-                "bi": batches_s[step],
-                "ti": batches_t[step],
-                "ramp": frac,
-                **_patch_values(patches, step),
-            }
-            vals = steppers[frozen](values)
-            log.add(names[frozen], vals)
-        log.flush()
-        for frozen, stepper in steppers.items():
-            stepper.release()
-            stages.append(stepper)
-            for key, sec in stepper.seconds.items():
-                phases[f"{'warmup' if frozen else 'network'}.{key}"] = sec
-        with torch.no_grad():
-            cage_src, cage_dst = net(enc_src, enc_tgt)
-            cage_src, cage_dst = cage_src.detach(), cage_dst.detach()
-        t_network = time.perf_counter() - t1
-        if cfg.refine_steps > 0:
-            refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
-            cage_dst, refine_stepper = _refine_deformed_cage(
-                cfg, pool, pool_normals, tgt, cage_src, cage_dst, faces, gen, refine_log, use_graph, phases
-            )
-            stages += [refine_stepper] if refine_stepper is not None else []
-            for key, sec in (refine_stepper.seconds if refine_stepper is not None else {}).items():
-                phases[f"refine.{key}"] = sec
-    t_learn = time.perf_counter() - t1
-
-    t2 = time.perf_counter()
-    with torch.no_grad():
-        ei = _subset(src.shape[0], cfg.eval_samples, gen, device)
-        ej = _subset(tgt.shape[0], cfg.eval_samples, gen, device)
-        phi_e, w_e = mean_value_coordinates_chunked(src[ei], cage_src, faces, chunk_elements=1 << 19)
-        before = float(chamfer_distance(src[ei], tgt[ej]))
-        after = float(chamfer_distance(phi_e @ cage_dst, tgt[ej]))
-        outside = float((w_e <= 0).to(torch.float64).mean())
-    t_eval = time.perf_counter() - t2
-
-    dst_center, dst_scale = s_center, (t_scale if keep_target_scale else s_scale)
-    world_src = Cage(cage_src * s_scale + s_center, faces)
-    world_dst = Cage(cage_dst * dst_scale + dst_center, faces)
-    cfg_dict = {**asdict(cfg), "seed": int(seed), "keep_target_scale": bool(keep_target_scale)}
-    return LearnedCages(
-        cage_src=world_src,
-        cage_dst=world_dst,
-        losses=history,
-        chamfer_before=before,
-        chamfer_after=after,
-        timings={
-            "setup": t_setup,
-            "learn": t_learn,
-            "eval": t_eval,
-            "total": time.perf_counter() - t0,
-            "refine": t_learn - t_network,
-            "per_step": t_network / max(1, cfg.num_steps),
-            **phases,
-        },
-        cuda_graph=any(st.replayed for st in stages) and not any(st.failed for st in stages),
-        source_center=s_center,
-        source_scale=s_scale,
-        target_center=t_center,
-        target_scale=t_scale,
-        outside_fraction=outside if math.isfinite(outside) else 1.0,
-        config=cfg_dict,
-        fused_kernels=fused,
-    )
