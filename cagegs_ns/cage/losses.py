@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.cage.template import radial_gauge
-from cagegs_ns.ops.chamfer import DEFAULT_CHUNK_ELEMENTS, chamfer_distance, knn_indices
+from cagegs_ns.ops.chamfer import DEFAULT_CHUNK_ELEMENTS, chamfer_distance, knn_indices, rank_neighbours
 from cagegs_ns.types import Cage
 
 NEURALCAGE_WEIGHTS = {"chamfer": 1.0, "mvc": 0.1, "symmetry": 0.5, "p2f": 0.1, "normal": 0.1}
@@ -273,11 +273,8 @@ def batched_source_patches(
             chunk = points[start : start + per_chunk]
             if chunk.device.type == "cpu":
                 idx = torch.stack([knn_indices(p, p, k) for p in chunk])
-            else:
-                # knn_indices' exhaustive ranking, for the whole chunk at once
-                r_sq = (chunk * chunk).sum(-1)
-                d = r_sq[:, None, :] - 2.0 * torch.bmm(chunk, chunk.transpose(1, 2))
-                idx = torch.topk(d, k, dim=2, largest=False, sorted=True).indices
+            else:  # knn_indices' exhaustive ranking, for the whole chunk at once
+                idx = rank_neighbours(chunk, chunk, k)
             flat = chunk.reshape(-1, 3).to(torch.float64)
             base = torch.arange(chunk.shape[0], device=idx.device) * num
             cov, center = _patch_covariance(flat, (idx + base[:, None, None]).reshape(-1, k))

@@ -77,16 +77,21 @@ def knn_indices(query: Tensor, ref: Tensor, k: int = 1, chunk_elements: int | No
         q_all, r = query.detach(), ref.detach()
         r_sq = (r * r).sum(-1)
         for start in range(0, q_all.shape[0], step):
-            q = q_all[start : start + step]
-            # |q|^2 is constant per row, so it does not change the ranking.
-            d = r_sq[None, :] - 2.0 * (q @ r.T)
-            # one neighbour: a single reduction (a top-k runs several radix passes on a GPU)
-            out.append(
-                d.argmin(1, keepdim=True)
-                if k == 1
-                else torch.topk(d, k, dim=1, largest=False, sorted=True).indices
-            )
+            out.append(rank_neighbours(q_all[start : start + step], r, k, r_sq))
     return torch.cat(out) if out else query.new_zeros(0, k, dtype=torch.long)
+
+
+def rank_neighbours(query: Tensor, ref: Tensor, k: int, ref_sq: Tensor | None = None) -> Tensor:
+    """Indices [..., P, k] of the k nearest of ``ref`` [..., Q, 3] for every point of ``query``
+    [..., P, 3], ranked exhaustively (leading dimensions are batches; no gradient, no host sync).
+    ``ref_sq``: ``(ref * ref).sum(-1)`` when already computed."""
+    r_sq = (ref * ref).sum(-1) if ref_sq is None else ref_sq
+    # |q|^2 is constant per row, so it does not change the ranking.
+    d = r_sq[..., None, :] - 2.0 * (query @ ref.transpose(-1, -2))
+    # one neighbour: a single reduction (a top-k runs several radix passes on a GPU)
+    if k == 1:
+        return d.argmin(-1, keepdim=True)
+    return torch.topk(d, k, dim=-1, largest=False, sorted=True).indices
 
 
 def _kd_tree_knn(query: Tensor, ref: Tensor, k: int) -> Tensor | None:

@@ -8,8 +8,7 @@ Conventions:
 All maths runs in float64. Every function here is written without in-place updates and with
 guarded denominators, so reverse-mode (cage learning) and forward-mode AD (exact Jacobians) both
 flow through it. Within :func:`cagegs_ns.ops.native.fused_kernels` (cage learning), float64
-coordinates with respect to
-a cage whose vertices are the variables come from the fused kernel of
+coordinates with respect to a cage whose vertices are the variables come from the fused kernel of
 :mod:`cagegs_ns.ops.native` instead: the same formula, snapping and values, with the gradient
 with respect to the vertices in one pass.
 """
