@@ -1260,14 +1260,9 @@ def run(job: Job) -> Outcome:
         notes += selection.notes
         report.update(selection.report)
 
-    # The report figure is drawn in a thread. On a GPU it overlaps the learning (imports), the
-    # deformation and the write; on the CPU only the write, as it would take cores from the
-    # intra-op threads of the learning and the deformation.
+    # The report figure is drawn in a thread. On a GPU it overlaps the deformation and the write;
+    # on the CPU only the write, as it would take cores from the deformation's intra-op threads.
     overlap = device.type == "cuda"
-    if overlap and job.output.report_png and target.kind == "shape":
-        from cagegs_ns.cage.report import preload_drawing
-
-        Background(preload_drawing, name="cagegs-report-preload")
     with timer("cage"):
         if target.kind == "manual":
             cages = manual_cage(target)

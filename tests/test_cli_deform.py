@@ -409,29 +409,6 @@ def test_manual_cage_run_has_a_png_titled_with_the_source_run(
     assert titles and titles[0].startswith(run_name) and "config.yml" not in titles[0], titles
 
 
-def test_loss_panel_shows_every_curve():
-    """The log axis spans the curves' meaningful values, not 1e-33 ... 1: a term that is ~0 sits on
-    the floor, and a small but real term (1e-4) is inside the axis."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from cagegs_ns.cage.report import LOSS_RANGE_DECADES, _loss_panel
-
-    steps = 50
-    losses = [
-        {"total": 1.0 - 0.01 * i, "chamfer": 0.5 - 0.005 * i, "mvc": 1e-33, "p2f": 1e-4 + 1e-6 * i}
-        for i in range(steps)
-    ]
-    fig, ax = plt.subplots()
-    _loss_panel(ax, losses, "loss")
-    lo, hi = ax.get_ylim()
-    plt.close(fig)
-    assert lo <= 1e-4 and hi >= 1.0
-    assert hi / lo <= 10 ** (LOSS_RANGE_DECADES + 1)
-
-
 def test_fold_warning_names_the_frame_flags(tmp_path, source, capsys, monkeypatch):
     """A learned cage that folds (here: a mirrored one) gets a hint at --source-up/--target-up and
     the yaw search."""

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import io
 
+import numpy as np
 import pytest
 import torch
 
 
 def test_decade_labels_are_plain_text_superscripts():
-    from cagegs_ns.cage.report import _decade_formatter
+    from cagegs_ns.figure import decade_label
 
-    fmt = _decade_formatter()
-    assert fmt(1e-3, 0) == "10⁻³"
-    assert fmt(1.0, 0) == "10⁰"
-    assert fmt(100.0, 0) == "10²"
-    assert fmt(3e-3, 0) == "" and fmt(0.0, 0) == ""
+    assert decade_label(1e-3) == "10⁻³"
+    assert decade_label(1.0) == "10⁰"
+    assert decade_label(100.0) == "10²"
+    assert decade_label(3e-3) == "" and decade_label(0.0) == ""
 
 
 def test_cage_report_is_a_png_of_the_figure_size():
@@ -30,7 +30,7 @@ def test_cage_report_is_a_png_of_the_figure_size():
     png = render_cage_report(cage, moved, pts, title="a → b")
     img = Image.open(io.BytesIO(png))
     assert img.format == "PNG" and img.size == (13 * 80, 8 * 80)
-    assert len(set(img.convert("L").getdata())) > 10  # something was drawn
+    assert len(np.unique(np.asarray(img.convert("L")))) > 10  # something was drawn
 
 
 @pytest.fixture(scope="module")
@@ -91,11 +91,44 @@ def test_background_png_is_complete_when_the_command_returns(example_run, manual
     Image.open(png).load()  # a truncated file raises
 
 
-def test_preload_drawing_imports_matplotlib_off_the_main_thread():
+def test_loss_panel_shows_every_curve():
+    """The log axis spans the curves' meaningful values, not 1e-33 ... 1: a term that is ~0 sits on
+    the floor, and a small but real term (1e-4) is inside the axis."""
+    from cagegs_ns.cage.report import LOSS_RANGE_DECADES, _loss_panel
+    from cagegs_ns.figure import Figure
+
+    steps = 50
+    losses = [
+        {"total": 1.0 - 0.01 * i, "chamfer": 0.5 - 0.005 * i, "mvc": 1e-33, "p2f": 1e-4 + 1e-6 * i}
+        for i in range(steps)
+    ]
+    ax = Figure(6, 4).add_axes((40, 20, 460, 300), legend=True)
+    _loss_panel(ax, losses)
+    lo, hi = ax.ylim
+    assert ax.ylog and lo <= 1e-4 and hi >= 1.0
+    assert hi / lo <= 10 ** (LOSS_RANGE_DECADES + 1)
+    assert [c.label for c in ax._curves] == ["chamfer", "mvc", "p2f", "total"]
+
+
+def test_report_draws_without_importing_matplotlib():
+    """The report figure is drawn with numpy and Pillow: a fresh process that renders one never
+    imports matplotlib (about half a second), and the PNG shows the source's points and the cage."""
+    import subprocess
     import sys
 
-    from cagegs_ns.cage.report import preload_drawing
-    from cagegs_ns.threads import Background
-
-    Background(preload_drawing).result()
-    assert "matplotlib.figure" in sys.modules and "matplotlib.backends.backend_agg" in sys.modules
+    code = (
+        "import io, sys, numpy as np, torch\n"
+        "from PIL import Image\n"
+        "from cagegs_ns.cage.report import render_cage_report\n"
+        "from cagegs_ns.cage.template import fit_template, icosphere\n"
+        "pts = torch.randn(500, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))\n"
+        "cage = fit_template(icosphere(42), pts, 0.1)\n"
+        "png = render_cage_report(cage, cage.with_verts(cage.verts * 1.1), pts, title='a → b')\n"
+        "img = Image.open(io.BytesIO(png)).convert('RGB')\n"
+        "colours = set(map(tuple, np.asarray(img).reshape(-1, 3).tolist()))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
+        "print((0, 0, 0) in colours, any(b > 150 and r < 150 for r, g, b in colours))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[:2] == ["[]", "True True"], proc.stdout

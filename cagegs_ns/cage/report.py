@@ -3,8 +3,6 @@ learned pair."""
 
 from __future__ import annotations
 
-import io
-import math
 from collections.abc import Callable
 from functools import partial
 
@@ -13,6 +11,7 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.cage.learn import LearnedCages
+from cagegs_ns.figure import CYCLE, Axes, Figure
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
 
@@ -51,20 +50,6 @@ def loss_limits(curves: list[np.ndarray]) -> tuple[float, float]:
     lo = min(float(np.percentile(c, 5)) for c in positive)
     lo = max(lo, hi * 10.0**-LOSS_RANGE_DECADES)
     return lo / 1.5, hi * 1.5
-
-
-def preload_drawing() -> None:
-    """Imports what drawing a report needs (matplotlib: about half a second) and loads its font, so
-    that a later drawing starts at once. Meant for a thread that runs while the cage is learned."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.collections import LineCollection  # noqa: F401
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import FuncFormatter  # noqa: F401
-
-    fig = Figure(figsize=(1, 1), dpi=10)
-    FigureCanvasAgg(fig)
-    fig.text(0.5, 0.5, "0")
-    fig.savefig(io.BytesIO(), format="png")  # also loads the image writer's plug-ins
 
 
 def render_report(
@@ -166,12 +151,6 @@ def _render(
     loss_title: str | None,
     title: str | None,
 ) -> bytes:
-    # matplotlib's object API (no pyplot: no global figure state, safe off the main thread) and
-    # fixed margins instead of tight_layout, which draws the whole figure once more.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.collections import LineCollection
-    from matplotlib.figure import Figure
-
     vs, vd = cage_src.verts.detach().cpu().to(torch.float64), cage_dst.verts.detach().cpu().to(torch.float64)
     faces = cage_src.faces.cpu()
     phi, _ = mean_value_coordinates_chunked(torch.from_numpy(src), vs, faces)
@@ -187,12 +166,10 @@ def _render(
     with_loss = loss_title is not None
     heights = [1.0] * len(rows) + ([0.8] if with_loss else [])
     width, height = 13.0, 4.0 * sum(heights)  # inches
-    fig = Figure(figsize=(width, height), dpi=80)
-    FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(
-        len(heights),
+    fig = Figure(width, height, dpi=80)
+    boxes = fig.grid(
+        heights,
         3,
-        height_ratios=heights,
         left=0.45 / width,
         right=1.0 - 0.15 / width,
         bottom=0.5 / height,
@@ -202,64 +179,39 @@ def _render(
     )
     for r, (name, sets, cage_v) in enumerate(rows):
         for c, (ax_h, ax_v, view) in enumerate(_VIEWS):
-            ax = fig.add_subplot(grid[r, c])
-            for pts, color in sets:
-                # markers (one stamp per point) draw far faster than a scatter collection
-                ax.plot(pts[:, ax_h], pts[:, ax_v], ls="none", marker="o", ms=0.8, mew=0, c=color, alpha=0.5)
-            if cage_v is not None:
-                seg = cage_v[edges][:, :, [ax_h, ax_v]]
-                ax.add_collection(LineCollection(seg, colors="k", linewidths=0.6, alpha=0.7))
-                ax.plot(cage_v[:, ax_h], cage_v[:, ax_v], ls="none", marker="o", ms=2.0, mew=0, c="k")
-            ax.set_aspect("equal", adjustable="datalim")
-            # a fixed title position (y given) skips matplotlib's search for overlapping labels
-            ax.set_title(f"{name} — {view}", fontsize=9, y=1.0)
-            ax.locator_params(nbins=6)
-            ax.tick_params(labelsize=7)
-    if with_loss:
-        _loss_panel(fig.add_subplot(grid[len(rows), :]), losses, loss_title)
-    if title:
-        fig.suptitle(title, y=1.0 - 0.15 / height, va="top")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
-
-
-_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
-
-
-def _decade_formatter():
-    """Labels ``10⁻³`` for the decades of a log axis, in plain text (matplotlib's default labels are
-    mathtext, whose parser costs a noticeable part of the figure's time)."""
-    from matplotlib.ticker import FuncFormatter
-
-    def label(value: float, _pos: int) -> str:
-        exponent = round(math.log10(value)) if value > 0 else 0
-        if value <= 0 or not math.isclose(value, 10.0**exponent, rel_tol=1e-9):
-            return ""
-        return "10" + str(exponent).translate(_SUPERSCRIPT)
-
-    return FuncFormatter(label)
-
-
-def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
-    if losses:
-        keys = sorted({k for rec in losses for k in rec} - {"stage"})
-        steps = np.arange(len(losses))
-        refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
-        if refine:  # the second stage: deformed-cage vertices optimised directly
-            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
-            ax.text(
-                refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top", fontsize=7
+            ax = fig.add_axes(
+                boxes[r][c], title=f"{name} — {view}", equal=True, tick_size=7.0, max_intervals=6
             )
-        curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
-        lo, hi = loss_limits(curves)
-        for k, vals in zip(keys, curves, strict=True):
-            style = dict(color="k", lw=1.6, ls="--") if k == "total" else dict(lw=1.0)
-            shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
-            ax.plot(steps, shown, label=k, **style)
-        ax.set_yscale("log")
-        ax.set_ylim(lo, hi)
-        ax.yaxis.set_major_formatter(_decade_formatter())
-        ax.legend(fontsize=8, ncol=len(keys))
-    ax.set_xlabel("step")
-    ax.set_title(loss_title, fontsize=9, y=1.0)
+            for pts, color in sets:
+                ax.points(pts[:, [ax_h, ax_v]], color, alpha=0.5, size=0.8)
+            if cage_v is not None:
+                ax.segments(cage_v[edges][:, :, [ax_h, ax_v]], "k", width=0.6, alpha=0.7)
+                ax.points(cage_v[:, [ax_h, ax_v]], "k", size=2.0)
+    if with_loss:
+        loss_row = boxes[len(rows)]
+        box = (loss_row[0][0], loss_row[0][1], loss_row[-1][2], loss_row[-1][3])
+        _loss_panel(fig.add_axes(box, title=loss_title, xlabel="step", legend=True), losses)
+    if title:
+        fig.suptitle(title, 0.15 * fig.dpi)
+    return fig.png()
+
+
+def _loss_panel(ax: Axes, losses: list[dict[str, float]]) -> None:
+    if not losses:
+        return
+    keys = sorted({k for rec in losses for k in rec} - {"stage"})
+    steps = np.arange(len(losses), dtype=np.float64)
+    refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
+    if refine:  # the second stage: deformed-cage vertices optimised directly
+        ax.span_x(refine[0], refine[-1], "0.92")
+        ax.text(refine[0], 1.0, " cage refinement", size=7)
+    curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
+    lo, hi = loss_limits(curves)
+    ax.ylog, ax.ylim = True, (lo, hi)
+    colours = iter(CYCLE)
+    for k, vals in zip(keys, curves, strict=True):
+        shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
+        if k == "total":
+            ax.curve(steps, shown, "k", width=1.6, dashed=True, label=k)
+        else:
+            ax.curve(steps, shown, next(colours), width=1.0, label=k)
