@@ -412,6 +412,7 @@ class Figure:
         flat = canvas.reshape(-1, 3)
         for p in ax._points:
             px = to_px(p.xy) * ss
+            px = px[np.isfinite(px).all(1)]
             d = max(1, round(p.size_px * ss))
             offs = np.arange(d) - (d - 1) / 2.0
             oy, ox = np.meshgrid(offs, offs, indexing="ij")

@@ -130,3 +130,13 @@ def test_text_draws_without_matplotlibs_font(monkeypatch):
         assert (_pixels(fig).sum(-1) < 300).any()
     finally:
         figure.font.cache_clear()
+
+
+def test_non_finite_points_and_curve_values_are_left_out(recwarn):
+    fig = Figure(1.0, 1.0, dpi=100)
+    ax = fig.add_axes((10, 10, 90, 90), legend=True)
+    ax.points(np.array([[0.2, 0.2], [np.nan, 0.5], [0.8, np.inf]]), "tab:blue", size=3.0)
+    ax.curve(np.array([0.0, 0.5, 1.0]), np.array([np.nan, np.nan, np.nan]), "k", label="empty")
+    img = _pixels(fig)
+    assert (img[10:90, 10:90, 2] > img[10:90, 10:90, 0] + 50).any()  # the finite point
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
