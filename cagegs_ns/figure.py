@@ -104,6 +104,11 @@ def points_to_px(points: float, dpi: float) -> float:
     return points * dpi / 72.0
 
 
+def font_px(size: float, dpi: float) -> int:
+    """A font size in points as whole pixels (at least one) at ``dpi``."""
+    return max(1, round(points_to_px(size, dpi)))
+
+
 def nice_ticks(lo: float, hi: float, max_intervals: int = 6) -> np.ndarray:
     """Ticks inside ``[lo, hi]`` at the smallest round step (1, 2, 2.5 or 5 × 10^k) of at least
     ``(hi - lo) / max_intervals`` that leaves two ticks in the range (matplotlib's ``MaxNLocator``)."""
@@ -190,7 +195,6 @@ class _Curve:
     xy: np.ndarray  # [K, 2] data; NaN breaks the curve
     color: tuple[int, int, int]
     width_px: float
-    alpha: float = 1.0
     dash: tuple[float, float] | None = None
     label: str | None = None
 
@@ -251,7 +255,7 @@ class Axes:
         xy = np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)], axis=1)
         w = points_to_px(width, self.dpi)
         dash = (3.7 * w, 1.6 * w) if dashed else None
-        self._curves.append(_Curve(xy, rgb(color), w, 1.0, dash, label))
+        self._curves.append(_Curve(xy, rgb(color), w, dash, label))
 
     def span_x(self, x0: float, x1: float, color: Color) -> None:
         """A shaded band from x0 to x1 over the panel's height."""
@@ -259,11 +263,11 @@ class Axes:
 
     def text(self, x: float, y_fraction: float, text: str, size: float) -> None:
         """Text whose top left is at data x and at ``y_fraction`` of the panel's height."""
-        self._texts.append(_Text(x, y_fraction, text, round(points_to_px(size, self.dpi))))
+        self._texts.append(_Text(x, y_fraction, text, font_px(size, self.dpi)))
 
     def px(self, size: float) -> int:
-        """A font size in points as whole pixels."""
-        return max(1, round(points_to_px(size, self.dpi)))
+        """A font size in points as whole pixels at the panel's resolution."""
+        return font_px(size, self.dpi)
 
     def intervals(self, axis: int) -> int:
         """The most tick intervals on an axis (0: x, 1: y): ``max_intervals``, else as many as fit
@@ -373,7 +377,7 @@ class Figure:
 
     def suptitle(self, text: str, y_px: float, size: float = 12.0) -> None:
         """A centred title whose top is ``y_px`` below the figure's top."""
-        self._titles.append((y_px, text, round(points_to_px(size, self.dpi))))
+        self._titles.append((y_px, text, font_px(size, self.dpi)))
 
     # -- drawing
 
@@ -436,7 +440,7 @@ class Figure:
                 draw.line([(xa, ya), (xb, yb)], fill=fill, width=lw)
         for c in ax._curves:
             px = to_px(c.xy) * ss
-            fill = (*c.color, round(255 * c.alpha))
+            fill = (*c.color, 255)
             lw = max(1, round(c.width_px * ss))
             finite = np.isfinite(px).all(1)
             breaks = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
@@ -454,10 +458,15 @@ class Figure:
         tick_len = points_to_px(3.5, self.dpi)
         pad = points_to_px(3.5, self.dpi)
         tick_font = font(ax.px(ax.tick_size))
-        # x ticks
+
+        def x_px(values: np.ndarray) -> np.ndarray:
+            return to_px(np.stack([values, np.ones_like(values)], 1))[:, 0]
+
+        def y_px(values: np.ndarray) -> np.ndarray:
+            return to_px(np.stack([np.full_like(values, xlim[0]), values], 1))[:, 1]
+
         xt = nice_ticks(*xlim, ax.intervals(0))
-        xpx = x0 + (xt - xlim[0]) / (xlim[1] - xlim[0]) * (x1 - x0)
-        for value, label in zip(xpx, tick_labels(xt), strict=True):
+        for value, label in zip(x_px(xt), tick_labels(xt), strict=True):
             draw.line([(value, y1), (value, y1 + tick_len)], fill=(0, 0, 0), width=1)
             draw.text((value, y1 + tick_len + pad), label, fill=(0, 0, 0), font=tick_font, anchor="mt")
         # y ticks
@@ -470,20 +479,19 @@ class Figure:
                 for m in range(2, 10)
                 if ylim[0] <= m * 10.0**e <= ylim[1]
             ]
-            for v in minor:
-                py = float(to_px(np.array([xlim[0], v]))[1])
+            for py in y_px(np.array(minor)):
                 draw.line([(x0 - tick_len * 0.57, py), (x0, py)], fill=(0, 0, 0), width=1)
-            ticks = [(v, decade_label(v)) for v in decades]
+            yt = np.array(decades)
+            labels = [decade_label(v) for v in decades]
         else:
             yt = nice_ticks(*ylim, ax.intervals(1))
-            ticks = list(zip(yt, tick_labels(yt), strict=True))
-        for v, label in ticks:
-            py = float(to_px(np.array([xlim[0], v]))[1])
+            labels = tick_labels(yt)
+        for py, label in zip(y_px(yt), labels, strict=True):
             draw.line([(x0 - tick_len, py), (x0, py)], fill=(0, 0, 0), width=1)
             draw.text((x0 - tick_len - pad, py), label, fill=(0, 0, 0), font=tick_font, anchor="rm")
         draw.rectangle([x0, y0, x1, y1], outline=(0, 0, 0), width=1)
         for t in ax._texts:
-            px = float(to_px(np.array([t.x, 1.0]))[0])
+            px = float(x_px(np.array([t.x]))[0])
             py = y1 - t.y * (y1 - y0)
             draw.text((px, py), t.text, fill=(0, 0, 0), font=font(t.size_px), anchor="la")
         if ax.title:

@@ -23,6 +23,11 @@ def _np(t: Tensor) -> np.ndarray:
     return t.detach().cpu().to(torch.float64).numpy()
 
 
+def _normalised(points: Tensor, center: Tensor, scale: Tensor) -> np.ndarray:
+    """``points`` in the frame ``(points - center) / scale``, in float64 on the CPU."""
+    return _np((points.detach().cpu().to(torch.float64) - center.cpu()) / scale.cpu())
+
+
 def _subsample(points: np.ndarray, count: int, seed: int) -> np.ndarray:
     if points.shape[0] <= count:
         return points
@@ -88,16 +93,8 @@ def report_drawing(
     function returned draws it (PNG bytes). The drawing reads none of the caller's tensors, so it
     may run in another thread while the caller goes on. Arguments as for :func:`render_report`."""
     cage_src, cage_dst = (c.to("cpu") for c in learned.normalised_cages())
-    src = _subsample(
-        _np((source_points.to(torch.float64) - learned.source_center.cpu()) / learned.source_scale.cpu()),
-        max_points,
-        0,
-    )
-    tgt = _subsample(
-        _np((target_points.to(torch.float64) - learned.target_center.cpu()) / learned.target_scale.cpu()),
-        max_points,
-        1,
-    )
+    src = _subsample(_normalised(source_points, learned.source_center, learned.source_scale), max_points, 0)
+    tgt = _subsample(_normalised(target_points, learned.target_center, learned.target_scale), max_points, 1)
     loss_title = (
         f"loss — Chamfer (normalised) {learned.chamfer_before:.3g} → {learned.chamfer_after:.3g}, "
         f"{learned.timings.get('total', float('nan')):.1f} s"
