@@ -234,10 +234,16 @@ def source_patches(points: Tensor, k: int = NEURALCAGE_KNN) -> LocalPatches:
     with torch.no_grad():
         k = min(k, points.shape[0])
         idx = knn_indices(points, points, k)
-        cov, center = _patch_covariance(points.to(torch.float64), idx)
-        normals = smallest_eigenvector(cov)
-        offsets = ((points.to(torch.float64) - center) * normals).sum(-1)
+        normals, offsets = _plane_of_patches(points.to(torch.float64), idx)
     return LocalPatches(idx=idx, normals=normals, offsets=offsets)
+
+
+def _plane_of_patches(points: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    """The PCA plane of every patch ``points[idx[p]]`` (float64 [P, 3] points, [P, k] indices):
+    unit normals [P, 3] (sign arbitrary) and each point's signed offset [P] from its patch's plane."""
+    cov, center = _patch_covariance(points, idx)
+    normals = smallest_eigenvector(cov)
+    return normals, ((points - center) * normals).sum(-1)
 
 
 def batched_source_patches(
@@ -277,9 +283,7 @@ def batched_source_patches(
                 idx = rank_neighbours(chunk, chunk, k)
             flat = chunk.reshape(-1, 3).to(torch.float64)
             base = torch.arange(chunk.shape[0], device=idx.device) * num
-            cov, center = _patch_covariance(flat, (idx + base[:, None, None]).reshape(-1, k))
-            normals = smallest_eigenvector(cov)
-            offsets = ((flat - center) * normals).sum(-1)
+            normals, offsets = _plane_of_patches(flat, (idx + base[:, None, None]).reshape(-1, k))
             idx_out.append(idx)
             normal_out.append(normals.reshape(chunk.shape[0], num, 3))
             offset_out.append(offsets.reshape(chunk.shape[0], num))
