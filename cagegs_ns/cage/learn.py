@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import torch
 from torch import Tensor
@@ -428,29 +428,29 @@ def _stage_patches(
         return L.batched_source_patches(pool[batches], cfg.knn)
 
 
+_PATCH_FIELDS = tuple(f.name for f in fields(L.LocalPatches))
+"""The tensors of a step's source patches, each one of the step's static inputs."""
+
+
 def _patch_inputs(patches: L.LocalPatches | None) -> dict[str, Tensor]:
     """Static step inputs for one step's slice of :func:`_stage_patches` (none without patches)."""
     if patches is None:
         return {}
-    return {
-        "idx": torch.zeros_like(patches.idx[0]),
-        "normals": torch.zeros_like(patches.normals[0]),
-        "offsets": torch.zeros_like(patches.offsets[0]),
-    }
+    return {name: torch.zeros_like(getattr(patches, name)[0]) for name in _PATCH_FIELDS}
 
 
 def _patch_values(patches: L.LocalPatches | None, step: int) -> dict[str, Tensor]:
     """Step ``step``'s patches, to be copied into the inputs of :func:`_patch_inputs`."""
     if patches is None:
         return {}
-    return {"idx": patches.idx[step], "normals": patches.normals[step], "offsets": patches.offsets[step]}
+    return {name: getattr(patches, name)[step] for name in _PATCH_FIELDS}
 
 
 def _step_patches(inp: dict[str, Tensor]) -> L.LocalPatches | None:
     """The step's source patches from its static inputs (None: the stage has none)."""
-    if "idx" not in inp:
+    if _PATCH_FIELDS[0] not in inp:
         return None
-    return L.LocalPatches(idx=inp["idx"], normals=inp["normals"], offsets=inp["offsets"])
+    return L.LocalPatches(**{name: inp[name] for name in _PATCH_FIELDS})
 
 
 def _refine_deformed_cage(
