@@ -334,3 +334,22 @@ def test_writing_a_run_does_not_import_nerfstudio(source, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "x" / "cagegs" / "t" / "config.yml").is_file()
     assert (tmp_path / "x" / "splatfacto" / "t" / "config.yml").is_file()
+
+
+def test_config_edit_is_the_same_with_either_yaml_parser(source, monkeypatch):
+    """libyaml's parser (used where PyYAML has it) and the pure Python one give the same edit,
+    anchors and python tags included, from the text or from an already composed tree."""
+    import yaml
+
+    from cagegs_ns.ns import config_io
+
+    if not getattr(yaml, "__with_libyaml__", False):
+        pytest.skip("PyYAML without libyaml: only the pure Python parser exists")
+    text = Path(source[0]).read_text(encoding="utf-8")
+    assert "&id" in text and "*id" in text  # the source config has anchors and aliases
+    args = ("/tmp/out", "deformed", "cagegs", "2001-01-01_000000", {"interpolation": 0.5})
+    with_c = config_io.edit_output_config(text, *args)
+    from_tree = config_io.edit_output_config(config_io.compose_config(text), *args)
+    monkeypatch.delattr(yaml, "CSafeLoader")
+    pure = config_io.edit_output_config(text, *args)
+    assert with_c == pure == from_tree

@@ -290,11 +290,14 @@ def _make_data_absolute(node: Any) -> None:
 
 
 def compose_config(text: str) -> Any:
-    """The YAML node tree of a config.yml (python tags kept as tags; nothing is constructed)."""
+    """The YAML node tree of a config.yml (python tags kept as tags; nothing is constructed).
+
+    libyaml's parser composes it where PyYAML was built with it (about 5x faster than the pure
+    Python one; the same nodes)."""
     import yaml
 
     try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        root = yaml.compose(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as e:
         raise ValueError(f"not a readable nerfstudio config.yml ({e})") from e
     if not isinstance(root, yaml.MappingNode) or not root.tag.endswith("TrainerConfig"):
@@ -312,7 +315,7 @@ def config_model_node(root: Any) -> Any:
 
 
 def edit_output_config(
-    text: str,
+    text: str | Any,
     output_dir: str | os.PathLike,
     experiment_name: str,
     method_name: str,
@@ -327,7 +330,7 @@ def edit_output_config(
     :data:`MODEL_CLASSES`; :data:`CAGEGS_MODEL_FIELDS` are dropped for plain splatfacto).
 
     Args:
-        text: the source config.yml.
+        text: the source config.yml, or its node tree from :func:`compose_config` (then edited in place).
         output_dir: root of the output runs.
         experiment_name: experiment folder name.
         method_name: "cagegs" or "splatfacto".
@@ -348,7 +351,7 @@ def edit_output_config(
     for what, value in (("experiment_name", experiment_name), ("timestamp", timestamp)):
         if not value or "/" in value or "\\" in value or value in (".", ".."):
             raise ValueError(f"{what} must be a plain folder name, got {value!r}")
-    root = compose_config(text)
+    root = compose_config(text) if isinstance(text, str) else text
     _set(root, "output_dir", _path_node(Path(output_dir).absolute()))
     for key, value in (
         ("experiment_name", experiment_name),

@@ -205,20 +205,20 @@ def write_run(
             model_fields["rotate_sh"] = bool(rotate_sh)
     ckpt_path: Path | None = None
     if source_config is not None:
-        source_text = source_config.read_text(encoding="utf-8")
-        model_sh = model_sh_degree(compose_config(source_text))
+        source_yaml = compose_config(source_config.read_text(encoding="utf-8"))
+        model_sh = model_sh_degree(source_yaml)
         if source_ckpt is None:
             ckpt_path = find_latest_checkpoint(source_config)
             source_ckpt, _, _ = load_splatfacto_checkpoint(ckpt_path)
     else:
         from cagegs_ns.ns.config_io import dump_config, stock_splatfacto_config
 
-        source_text = dump_config(stock_splatfacto_config(run_dir / "data", splats.sh_degree))
+        source_yaml = dump_config(stock_splatfacto_config(run_dir / "data", splats.sh_degree))
         model_sh = splats.sh_degree
         if source_ckpt is None:
             source_ckpt = fresh_checkpoint(splats, step=0)
     config_text = edit_output_config(
-        source_text, Path(output_dir).absolute(), experiment_name, method_name, timestamp, model_fields
+        source_yaml, Path(output_dir).absolute(), experiment_name, method_name, timestamp, model_fields
     )
     if model_sh != splats.sh_degree:
         raise ValueError(
