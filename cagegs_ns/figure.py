@@ -1,5 +1,5 @@
 """A raster figure drawn with numpy and Pillow: panels with a frame, ticks and tick labels, point
-sets, line segments, curves on linear or log axes, shaded spans, a legend and titles.
+sets, line segments, curves on linear or log axes, shaded spans, images, a legend and titles.
 
 The cage report has ten panels and thousands of points; matplotlib needs about a second to draw it
 (mostly creating its tick objects) and half a second to import. This draws the same kind of figure
@@ -8,7 +8,7 @@ in a few tens of milliseconds.
 Drawing is deferred: panels collect what they show in data coordinates, and :meth:`Figure.png`
 fixes each panel's limits, then paints in layers: shaded spans, points (alpha-blended, each point
 composited once per stamp), lines (these three supersampled and reduced, so edges are smooth),
-then frames, ticks and text at the final resolution, so they stay crisp.
+then images (nearest neighbour), frames, ticks and text at the final resolution, so they stay crisp.
 
 Coordinates: figure boxes are ``(x0, y0, x1, y1)`` in pixels, y down; data y grows upwards.
 """
@@ -225,6 +225,11 @@ class Axes:
     ylim: tuple[float, float] | None = None
     legend: bool = False
     legend_size: float = 8.0
+    legend_columns: int | None = None
+    """Legend entries per row (None: all in one row)."""
+    ticks: bool = True
+    """Tick marks and tick labels on both axes (:meth:`image` turns them off)."""
+    _image: np.ndarray | None = None
     _points: list[_Points] = field(default_factory=list)
     _segments: list[tuple[np.ndarray, tuple[int, int, int], float, float]] = field(default_factory=list)
     _curves: list[_Curve] = field(default_factory=list)
@@ -265,6 +270,23 @@ class Axes:
         """Text whose top left is at data x and at ``y_fraction`` of the panel's height."""
         self._texts.append(_Text(x, y_fraction, text, font_px(size, self.dpi)))
 
+    def image(self, img: np.ndarray) -> None:
+        """Show ``img`` ([H, W] grey levels or [H, W, 3] RGB, in [0, 1]) over the whole panel, each
+        pixel a block (nearest neighbour), without ticks. The panel shrinks about its centre to the
+        image's aspect ratio, as matplotlib's ``imshow`` does."""
+        img = np.asarray(img, dtype=np.float64)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        if img.ndim != 3 or img.shape[2] != 3 or 0 in img.shape:
+            raise ValueError(f"an image is [H, W] or [H, W, 3], got shape {img.shape}")
+        self._image = np.rint(np.clip(np.nan_to_num(img), 0.0, 1.0) * 255).astype(np.uint8)
+        x0, y0, x1, y1 = self.box
+        h, w = img.shape[:2]
+        scale = min((x1 - x0) / w, (y1 - y0) / h)
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        self.box = (cx - w * scale / 2, cy - h * scale / 2, cx + w * scale / 2, cy + h * scale / 2)
+        self.ticks = False
+
     def px(self, size: float) -> int:
         """A font size in points as whole pixels at the panel's resolution."""
         return font_px(size, self.dpi)
@@ -299,6 +321,9 @@ class Axes:
                 lims.append((float(given[0]), float(given[1])))
                 continue
             a, b = float(lo[i]), float(hi[i])
+            if i == 1 and self.ylog:
+                lims.append(self._log_limits())
+                continue
             if b <= a:
                 pad = abs(a) * 0.05 or 0.05
                 a, b = a - pad, b + pad
@@ -313,6 +338,18 @@ class Axes:
             x0, x1 = cx - per_px * w_px / 2, cx + per_px * w_px / 2
             y0, y1 = cy - per_px * h_px / 2, cy + per_px * h_px / 2
         return (x0, x1), (y0, y1)
+
+    def _log_limits(self) -> tuple[float, float]:
+        """Autoscaled log-axis limits: the positive data padded by :data:`MARGIN` in decades."""
+        ys = np.concatenate([c.xy[:, 1] for c in self._curves] + [p.xy[:, 1] for p in self._points] + [[]])
+        ys = ys[np.isfinite(ys) & (ys > 0)]
+        if ys.size == 0:
+            return 0.1, 10.0
+        a, b = math.log10(float(ys.min())), math.log10(float(ys.max()))
+        if b <= a:
+            a, b = a - 0.5, b + 0.5
+        pad = (b - a) * MARGIN
+        return 10.0 ** (a - pad), 10.0 ** (b + pad)
 
     def _mapper(self):
         (x0, x1), (y0, y1) = self._limits()
@@ -338,7 +375,7 @@ class Figure:
         self.dpi = dpi
         self.size = (round(width * dpi), round(height * dpi))
         self.axes: list[Axes] = []
-        self._titles: list[tuple[float, str, int]] = []
+        self._texts: list[tuple[float, float, str, int, str]] = []
 
     def grid(
         self,
@@ -377,7 +414,12 @@ class Figure:
 
     def suptitle(self, text: str, y_px: float, size: float = 12.0) -> None:
         """A centred title whose top is ``y_px`` below the figure's top."""
-        self._titles.append((y_px, text, font_px(size, self.dpi)))
+        self.text(self.size[0] / 2, y_px, text, size)
+
+    def text(self, x_px: float, y_px: float, text: str, size: float = 10.0, anchor: str = "ma") -> None:
+        """Text at pixel (x_px, y_px) of the figure; ``anchor`` as Pillow's (default: its top
+        centre)."""
+        self._texts.append((x_px, y_px, text, font_px(size, self.dpi), anchor))
 
     # -- drawing
 
@@ -396,11 +438,16 @@ class Figure:
         for ax, (to_px, _, _) in zip(self.axes, mapped, strict=True):
             self._lines(draw, ax, to_px)
         image = image.reduce(ss)
+        for ax in self.axes:
+            if ax._image is not None:
+                x0, y0, x1, y1 = (round(v) for v in ax.box)
+                block = Image.fromarray(ax._image, "RGB").resize((x1 - x0, y1 - y0), Image.NEAREST)
+                image.paste(block, (x0, y0))
         draw = ImageDraw.Draw(image, "RGBA")
         for ax, (to_px, xlim, ylim) in zip(self.axes, mapped, strict=True):
             self._frame(draw, ax, to_px, xlim, ylim)
-        for y_px, text, size in self._titles:
-            draw.text((w / 2, y_px), text, fill=(0, 0, 0), font=font(size), anchor="ma")
+        for x_px, y_px, text, size, anchor in self._texts:
+            draw.text((x_px, y_px), text, fill=(0, 0, 0), font=font(size), anchor=anchor)
         buf = io.BytesIO()
         image.save(buf, format="PNG", compress_level=3)
         return buf.getvalue()
@@ -465,12 +512,14 @@ class Figure:
         def y_px(values: np.ndarray) -> np.ndarray:
             return to_px(np.stack([np.full_like(values, xlim[0]), values], 1))[:, 1]
 
-        xt = nice_ticks(*xlim, ax.intervals(0))
+        xt = nice_ticks(*xlim, ax.intervals(0)) if ax.ticks else np.zeros(0)
         for value, label in zip(x_px(xt), tick_labels(xt), strict=True):
             draw.line([(value, y1), (value, y1 + tick_len)], fill=(0, 0, 0), width=1)
             draw.text((value, y1 + tick_len + pad), label, fill=(0, 0, 0), font=tick_font, anchor="mt")
         # y ticks
-        if ax.ylog:
+        if not ax.ticks:
+            yt, labels = np.zeros(0), []
+        elif ax.ylog:
             lo, hi = math.floor(math.log10(ylim[0])), math.ceil(math.log10(ylim[1]))
             decades = [10.0**e for e in range(lo, hi + 1) if ylim[0] <= 10.0**e <= ylim[1]]
             minor = [
@@ -498,7 +547,7 @@ class Figure:
             draw.text(((x0 + x1) / 2, y0 - points_to_px(6.0, self.dpi)), ax.title, fill=(0, 0, 0),
                       font=font(ax.px(ax.title_size)), anchor="md")  # fmt: skip
         if ax.xlabel:
-            below = y1 + tick_len + pad + ax.px(ax.tick_size) + pad
+            below = y1 + (tick_len + pad + ax.px(ax.tick_size) if ax.ticks else 0.0) + pad
             draw.text(
                 ((x0 + x1) / 2, below),
                 ax.xlabel,
@@ -517,8 +566,11 @@ class Figure:
         f = font(em)
         handle = 2.0 * em
         widths = [handle + 0.8 * em + draw.textlength(c.label, font=f) for c in entries]
-        box_w = 0.4 * em + sum(widths) + em * (len(entries) - 1) + 0.4 * em
-        box_h = 1.6 * em
+        ncols = min(len(entries), ax.legend_columns or len(entries))
+        nrows = math.ceil(len(entries) / ncols)
+        col_w = [max(widths[j::ncols]) for j in range(ncols)]
+        box_w = 0.4 * em + sum(col_w) + em * (ncols - 1) + 0.4 * em
+        box_h = 1.6 * em * nrows - 0.2 * em * (nrows - 1)  # rows 1.4 em apart
         x0, y0, x1, y1 = ax.box
         inset = 0.5 * em
         corners = {
@@ -539,8 +591,10 @@ class Figure:
         bx, by = min(corners.values(), key=covered)
         draw.rounded_rectangle([bx, by, bx + box_w, by + box_h], radius=3, fill=(255, 255, 255, 204),
                                outline=(204, 204, 204), width=1)  # fmt: skip
-        x, mid = bx + 0.4 * em, by + box_h / 2
-        for c, width in zip(entries, widths, strict=True):
+        for i, c in enumerate(entries):
+            row, col = divmod(i, ncols)
+            x = bx + 0.4 * em + sum(col_w[:col]) + em * col
+            mid = by + 0.8 * em + 1.4 * em * row
             lw = max(1, round(c.width_px))
             if c.dash is None:
                 draw.line([(x, mid), (x + handle, mid)], fill=(*c.color, 255), width=lw)
@@ -548,4 +602,3 @@ class Figure:
                 for run in _dash_runs(np.array([[x, mid], [x + handle, mid]]), *c.dash):
                     draw.line([tuple(q) for q in run], fill=(*c.color, 255), width=lw)
             draw.text((x + handle + 0.8 * em, mid), c.label, fill=(0, 0, 0), font=f, anchor="lm")
-            x += width + em

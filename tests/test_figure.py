@@ -140,3 +140,62 @@ def test_non_finite_points_and_curve_values_are_left_out(recwarn):
     img = _pixels(fig)
     assert (img[10:90, 10:90, 2] > img[10:90, 10:90, 0] + 50).any()  # the finite point
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_an_image_fills_its_panel_pixel_blocks_at_its_own_aspect_without_ticks():
+    fig = Figure(2.0, 2.0, dpi=100)  # 200 x 200 pixels
+    ax = fig.add_axes((20, 20, 180, 180))
+    grey_and_colour = np.zeros((1, 2, 3))
+    grey_and_colour[0, 0] = 0.5  # left pixel grey, right pixel red
+    grey_and_colour[0, 1] = (1.0, 0.0, 0.0)
+    ax.image(grey_and_colour)
+    assert ax.box == (20.0, 60.0, 180.0, 140.0)  # 2:1, centred in the 160 x 160 cell
+    img = _pixels(fig)
+    assert tuple(img[100, 60]) == (128, 128, 128) and tuple(img[100, 140]) == (255, 0, 0)
+    # nearest neighbour: one value per block, up to its edge
+    assert (img[62:139, 22:99] == 128).all() and (img[62:139, 101:179] == (255, 0, 0)).all()
+    # no ticks, no tick labels: outside the frame everything stays white
+    assert (img[:59] == 255).all() and (img[141:] == 255).all()
+
+
+def test_a_grey_image_is_shown_in_grey_levels_and_bad_shapes_are_refused():
+    fig = Figure(1.0, 1.0, dpi=100)
+    ax = fig.add_axes((0, 0, 100, 100))
+    ax.image(np.array([[0.0, 0.25], [np.nan, 2.0]]))
+    img = _pixels(fig)
+    assert tuple(img[25, 75]) == (64, 64, 64) and tuple(img[75, 75]) == (255, 255, 255)
+    assert tuple(img[75, 25]) == (0, 0, 0)  # NaN shows black
+    with pytest.raises(ValueError, match=r"\[H, W\] or \[H, W, 3\]"):
+        fig.add_axes((0, 0, 10, 10)).image(np.zeros((2, 2, 4)))
+
+
+def test_legend_columns_wrap_its_entries_into_rows():
+    fig = Figure(4.0, 3.0, dpi=100)
+    ax = fig.add_axes((40, 10, 390, 280), xlim=(0.0, 1.0), ylim=(0.0, 1.0), legend=True, legend_columns=2)
+    colours = [(255, 0, 0), (0, 0, 255), (0, 160, 0), (200, 0, 200)]
+    for i, colour in enumerate(colours):  # curves off-panel: only their legend handles show
+        ax.curve(np.array([0.0, 1.0]), np.array([5.0, 5.0]), colour, width=2.0, label=f"entry {i}")
+    img = _pixels(fig)
+
+    def where(colour):
+        rows, cols = np.nonzero((np.abs(img - np.array(colour)) < 30).all(-1))
+        return rows.mean(), cols.min()
+
+    (r0, c0), (r1, c1), (r2, c2), (r3, c3) = (where(c) for c in colours)
+    assert abs(r0 - r1) < 1 and abs(r2 - r3) < 1 and r2 > r0 + 5  # two rows
+    assert abs(c0 - c2) < 1 and abs(c1 - c3) < 1 and c1 > c0 + 20  # two aligned columns
+
+
+def test_log_axis_without_limits_pads_its_data_in_decades():
+    fig = Figure(2.0, 2.0, dpi=100)
+    ax = fig.add_axes((20, 20, 180, 180), ylog=True)
+    ax.curve(np.arange(4.0), np.array([1e-3, 0.0, 1e-1, 1.0]), "k")  # the zero is left out
+    (_, _), (y0, y1) = ax._limits()
+    np.testing.assert_allclose(np.log10([y0, y1]), [-3.15, 0.15], atol=1e-12)
+
+
+def test_figure_text_is_anchored_where_asked():
+    fig = Figure(3.0, 1.0, dpi=100)
+    fig.text(10, 50, "left", size=12, anchor="lm")
+    dark_cols = np.nonzero((_pixels(fig).sum(-1) < 300).any(0))[0]
+    assert 10 <= dark_cols.min() < 14 and dark_cols.max() < 150

@@ -132,3 +132,41 @@ def test_report_draws_without_importing_matplotlib():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split("\n")[:2] == ["[]", "True True"], proc.stdout
+
+
+def test_silhouette_report_draws_without_matplotlib_and_shows_the_masks():
+    """The silhouette fit's report: a fresh process draws it without importing matplotlib; each of
+    the first four views' rows shows the target, before, after and agreement images at the views'
+    own (wide) aspect, across the figure's width."""
+    import subprocess
+    import sys
+
+    code = (
+        "import io, sys, numpy as np\n"
+        "from PIL import Image\n"
+        "from cagegs_ns.image.fit import SilhouetteFitReport\n"
+        "from cagegs_ns.image.report import silhouette_report_png\n"
+        "h, w = 30, 60\n"
+        "target = np.zeros((h, w)); target[5:25, 10:50] = 1.0\n"
+        "before = np.zeros((h, w)); before[5:25, 20:40] = 1.0\n"
+        "curve = [{'step': float(s), 'loss': 1.0 / (1 + s), 'silhouette': 0.5 / (1 + s), 'mvc': 0.0,\n"
+        "          'iou': 0.5 + 0.04 * s} for s in range(0, 11, 2)]\n"
+        "r = SilhouetteFitReport(views=[f'v{i}' for i in range(5)], resolution=[(h, w)] * 5,\n"
+        "    iou_before=[0.5] * 5, iou_after=[0.9] * 5, loss_before=1.0, loss_after=0.1, curve=curve,\n"
+        "    num_gaussians=100, num_outside=0, backend='torch', seconds=1.0, max_offset=0.1, config={},\n"
+        "    targets=[target] * 5, before=[before] * 5, after=[target] * 5)\n"
+        "img = np.asarray(Image.open(io.BytesIO(silhouette_report_png(r))).convert('RGB')).astype(int)\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
+        "print(img.shape[1], int((img.sum(-1) == 0).any()))\n"
+        "black_cols = np.nonzero((img.sum(-1) == 0).sum(0) > 0)[0]\n"
+        "rows = np.nonzero((img.sum(-1) == 0).sum(1) > 50)[0]\n"
+        "print(black_cols.min() < 100, black_cols.max() > 900, rows.size)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.split("\n")
+    assert lines[0] == "[]" and lines[1] == "1100 1", proc.stdout
+    first, last, black_rows = lines[2].split()
+    assert first == "True" and last == "True"  # the four panels span the figure's width
+    # four rows of 2:1 images, each about 245 px wide, so about 4 x 122 rows hold black pixels
+    assert 4 * 100 < int(black_rows) < 4 * 140, proc.stdout

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
 from cagegs_ns.image.fit import SilhouetteFitReport
 
 MAX_VIEWS_SHOWN = 4
+
+_WIDTH_IN = 11.0
+"""Figure width (inches)."""
 
 
 def _overlay(target: np.ndarray, alpha: np.ndarray, threshold: float) -> np.ndarray:
@@ -27,6 +28,9 @@ def silhouette_report_png(
     """A PNG with, per view (at most 4), the target mask, the source's rendered alpha before the
     fit, the deformed alpha after, and an agreement overlay; below, the loss and IoU curves.
 
+    Drawn with :mod:`cagegs_ns.figure` (no matplotlib). Each row is as tall as its widest-to-
+    tallest view needs, so wide photographs leave no empty bands.
+
     Args:
         report: the fit's report (with its images).
         title: figure title.
@@ -35,21 +39,37 @@ def silhouette_report_png(
     Returns:
         The PNG file's bytes.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from cagegs_ns.cage.report import loss_limits
+    from cagegs_ns.figure import CYCLE, Figure
 
     n = min(len(report.targets), MAX_VIEWS_SHOWN)
     thr = float(report.config.get("iou_threshold", 0.5))
-    rows = n + 1
-    fig = Figure(figsize=(11.0, 2.6 * rows + 0.4), dpi=dpi)
-    FigureCanvasAgg(fig)
+    px = dpi / 72.0  # pixels per point
+    width = round(_WIDTH_IN * dpi)
+    left, right, gap = 0.04 * width, 0.98 * width, 0.02 * width
+    cell_w = (right - left - 3 * gap) / 4
+    title_h = 22 * px  # the panel titles above each row
+    more = len(report.targets) - n
+    top = (34 + (14 if more > 0 else 0)) * px
+    rows_y, y = [], top
+    for r in range(n):
+        aspect = max(
+            img.shape[0] / img.shape[1] for img in (report.targets[r], report.before[r], report.after[r])
+        )
+        rows_y.append((y + title_h, y + title_h + cell_w * aspect))
+        y = rows_y[-1][1] + 6 * px
+    curves_y = (y + title_h, y + title_h + 2.2 * dpi)
+    height_px = curves_y[1] + 40 * px
+    fig = Figure(_WIDTH_IN, height_px / dpi, dpi=dpi)
     fig.suptitle(
         f"{title}: mean IoU {report.mean_iou_before:.3f} → {report.mean_iou_after:.3f} "
         f"({report.num_gaussians:,} Gaussians, {report.backend})",
-        fontsize=11,
+        10 * px,
+        size=11,
     )
-    grid = fig.add_gridspec(rows, 4, hspace=0.35, wspace=0.08)
-    for r in range(n):
+    if more > 0:
+        fig.text(width / 2, 28 * px, f"(+{more} more views not shown)", size=8)
+    for r, (y0, y1) in enumerate(rows_y):
         panels = [
             (report.targets[r], f"target: {report.views[r]}"),
             (report.before[r], f"before (IoU {report.iou_before[r]:.3f})"),
@@ -57,38 +77,40 @@ def silhouette_report_png(
             (_overlay(report.targets[r], report.after[r], thr), "after vs target"),
         ]
         for c, (img, label) in enumerate(panels):
-            ax = fig.add_subplot(grid[r, c])
-            if img.ndim == 2:
-                ax.imshow(img, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
-            else:
-                ax.imshow(img, interpolation="nearest")
-            ax.set_title(label, fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
-    if len(report.targets) > n:
-        fig.text(
-            0.5, 1.0 / rows, f"(+{len(report.targets) - n} more views not shown)", ha="center", fontsize=8
-        )
-    steps = [row["step"] for row in report.curve]
-    ax = fig.add_subplot(grid[n, 0:2])
+            x0 = left + c * (cell_w + gap)
+            fig.add_axes((x0, y0, x0 + cell_w, y1), title=label, title_size=8).image(img)
+
+    steps = np.array([row["step"] for row in report.curve], dtype=np.float64)
+    mid = (left + right) / 2
+    style = {"xlabel": "step", "label_size": 8.0, "tick_size": 7.0, "title_size": 9.0}
+    loss_ax = fig.add_axes(
+        (left + 30 * px, curves_y[0], mid - 2 * gap, curves_y[1]),
+        title="loss terms",
+        ylog=True,
+        legend=True,
+        legend_size=7.0,
+        legend_columns=3,
+        **style,
+    )
     if report.curve:
         keys = [k for k in report.curve[0] if k not in ("step", "iou")]
+        values = []
         for k in keys:
             vals = np.array([row.get(k, np.nan) for row in report.curve], dtype=np.float64)
             vals[~(vals > 0)] = np.nan  # log axis: zeros (e.g. regularisers at step 0) are gaps
-            if np.isfinite(vals).any():
-                ax.semilogy(steps, vals, label=k, lw=1.5 if k == "loss" else 1.0)
-        ax.legend(fontsize=7)
-    ax.set_xlabel("step", fontsize=8)
-    ax.set_title("loss terms", fontsize=9)
-    ax.tick_params(labelsize=7)
-    ax = fig.add_subplot(grid[n, 2:4])
+            values.append(vals)
+        shown = [(k, v) for k, v in zip(keys, values, strict=True) if np.isfinite(v).any()]
+        if shown:
+            lo, hi = loss_limits([v for _, v in shown])
+            loss_ax.ylim = (lo, hi)
+            for i, (k, vals) in enumerate(shown):
+                colour = CYCLE[i % len(CYCLE)]
+                loss_ax.curve(
+                    steps, np.clip(vals, lo, hi), colour, width=1.5 if k == "loss" else 1.0, label=k
+                )
+    iou_ax = fig.add_axes(
+        (mid + 2 * gap, curves_y[0], right, curves_y[1]), title="mean IoU", ylim=(0.0, 1.0), **style
+    )
     if report.curve:
-        ax.plot(steps, [row["iou"] for row in report.curve], color="tab:green")
-    ax.set_ylim(0.0, 1.0)
-    ax.set_xlabel("step", fontsize=8)
-    ax.set_title("mean IoU", fontsize=9)
-    ax.tick_params(labelsize=7)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
+        iou_ax.curve(steps, [row["iou"] for row in report.curve], "tab:green", width=1.5)
+    return fig.png()
