@@ -110,12 +110,22 @@ def test_loss_panel_shows_every_curve():
     assert [c.label for c in ax._curves] == ["chamfer", "mvc", "p2f", "total"]
 
 
-def test_report_draws_without_importing_matplotlib():
-    """The report figure is drawn with numpy and Pillow: a fresh process that renders one never
-    imports matplotlib (about half a second), and the PNG shows the source's points and the cage."""
+def _fresh_process(code: str) -> list[str]:
+    """The lines ``code`` prints when run in a fresh interpreter (which must succeed)."""
     import subprocess
     import sys
 
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.split("\n")
+
+
+_MATPLOTLIB_MODULES = "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
+
+
+def test_report_draws_without_importing_matplotlib():
+    """The report figure is drawn with numpy and Pillow: a fresh process that renders one never
+    imports matplotlib (about half a second), and the PNG shows the source's points and the cage."""
     code = (
         "import io, sys, numpy as np, torch\n"
         "from PIL import Image\n"
@@ -126,24 +136,22 @@ def test_report_draws_without_importing_matplotlib():
         "png = render_cage_report(cage, cage.with_verts(cage.verts * 1.1), pts, title='a → b')\n"
         "img = Image.open(io.BytesIO(png)).convert('RGB')\n"
         "colours = set(map(tuple, np.asarray(img).reshape(-1, 3).tolist()))\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
-        "print((0, 0, 0) in colours, any(b > 150 and r < 150 for r, g, b in colours))\n"
+        + _MATPLOTLIB_MODULES
+        + "print((0, 0, 0) in colours, any(b > 150 and r < 150 for r, g, b in colours))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split("\n")[:2] == ["[]", "True True"], proc.stdout
+    lines = _fresh_process(code)
+    assert lines[:2] == ["[]", "True True"], lines
 
 
-def test_silhouette_report_draws_without_matplotlib_and_shows_the_masks():
+def test_silhouette_report_draws_without_matplotlib_and_shows_the_masks(tmp_path):
     """The silhouette fit's report: a fresh process draws it without importing matplotlib; each of
     the first four views' rows shows the target, before, after and agreement images at the views'
     own (wide) aspect, across the figure's width."""
-    import subprocess
-    import sys
+    from PIL import Image
 
+    out = tmp_path / "silhouette.png"
     code = (
-        "import io, sys, numpy as np\n"
-        "from PIL import Image\n"
+        "import sys, numpy as np\n"
         "from cagegs_ns.image.fit import SilhouetteFitReport\n"
         "from cagegs_ns.image.report import silhouette_report_png\n"
         "h, w = 30, 60\n"
@@ -155,18 +163,13 @@ def test_silhouette_report_draws_without_matplotlib_and_shows_the_masks():
         "    iou_before=[0.5] * 5, iou_after=[0.9] * 5, loss_before=1.0, loss_after=0.1, curve=curve,\n"
         "    num_gaussians=100, num_outside=0, backend='torch', seconds=1.0, max_offset=0.1, config={},\n"
         "    targets=[target] * 5, before=[before] * 5, after=[target] * 5)\n"
-        "img = np.asarray(Image.open(io.BytesIO(silhouette_report_png(r))).convert('RGB')).astype(int)\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
-        "print(img.shape[1], int((img.sum(-1) == 0).any()))\n"
-        "black_cols = np.nonzero((img.sum(-1) == 0).sum(0) > 0)[0]\n"
-        "rows = np.nonzero((img.sum(-1) == 0).sum(1) > 50)[0]\n"
-        "print(black_cols.min() < 100, black_cols.max() > 900, rows.size)\n"
+        f"open({str(out)!r}, 'wb').write(silhouette_report_png(r))\n" + _MATPLOTLIB_MODULES
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.split("\n")
-    assert lines[0] == "[]" and lines[1] == "1100 1", proc.stdout
-    first, last, black_rows = lines[2].split()
-    assert first == "True" and last == "True"  # the four panels span the figure's width
+    assert _fresh_process(code)[0] == "[]"
+    img = np.asarray(Image.open(out).convert("RGB")).astype(np.int64)
+    black = img.sum(-1) == 0
+    assert img.shape[1] == 1100 and black.any()
+    cols = np.nonzero(black.any(0))[0]
+    assert cols.min() < 100 and cols.max() > 900  # the four panels span the figure's width
     # four rows of 2:1 images, each about 245 px wide, so about 4 x 122 rows hold black pixels
-    assert 4 * 100 < int(black_rows) < 4 * 140, proc.stdout
+    assert 4 * 100 < np.count_nonzero(black.sum(1) > 50) < 4 * 140
