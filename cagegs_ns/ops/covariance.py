@@ -4,10 +4,11 @@ Conventions:
     Quaternions are wxyz. Scales are log scales. Rotation matrices act on column vectors, so a
     Gaussian's covariance is ``R diag(exp(s))^2 R^T``.
 
-The reference path (:func:`update_covariance`, :func:`polar_rotation`) runs in float64 with
-``torch.linalg.svd`` on the CPU and with the Jacobi SVD below, in float64, on CUDA (cuSOLVER's
-batched 3x3 SVD is slow there; in float64 the two agree to ~2e-14 in covariance and ~6e-14 in
-the polar rotation, and Jacobi keeps thin scales more accurately). The fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`)
+The reference path (:func:`update_covariance`, :func:`polar_rotation`) runs in float64 with the
+Jacobi SVD below on every device: batched 3x3 SVDs are slow in cuSOLVER and in LAPACK (200k
+Gaussians on 2 CPU cores: 0.65 s against 2.2 s for both SVDs of the reference path), in float64
+the two agree to ~2e-14 in covariance and ~6e-14 in the polar rotation, and Jacobi keeps thin
+scales more accurately. ``method="torch"`` keeps ``torch.linalg.svd`` for comparison. The fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`)
 is a branch-free one-sided (Hestenes) Jacobi SVD with a fixed number of sweeps, meant for float32
 on GPU (the viewer's λ slider). One-sided Jacobi works on ``M = (J R) S`` itself, never on
 ``M^T M``, so it keeps the relative accuracy of small singular values of such column-scaled
@@ -38,13 +39,13 @@ _PAIRS = ((0, 1), (0, 2), (1, 2))
 
 SvdMethod = Literal["auto", "torch", "jacobi"]
 """SVD of the float64 reference path: ``torch.linalg.svd``, the float64 Jacobi SVD, or "auto"
-(Jacobi on CUDA, torch elsewhere)."""
+(the default: Jacobi, on every device)."""
 
 
-def _use_jacobi(method: SvdMethod, device: torch.device) -> bool:
+def _use_jacobi(method: SvdMethod) -> bool:
     if method not in ("auto", "torch", "jacobi"):
         raise ValueError(f"method must be 'auto', 'torch' or 'jacobi', got {method!r}")
-    return method == "jacobi" or (method == "auto" and device.type == "cuda")
+    return method != "torch"
 
 
 def det3(m: Tensor) -> Tensor:
@@ -81,7 +82,7 @@ def update_covariance(
 ) -> tuple[Tensor, Tensor]:
     """Rotation and scales of the deformed covariance ``J Σ J^T`` (float64 reference path).
 
-    ``M = J R S`` is decomposed as ``U diag(σ) V^T`` with ``torch.linalg.svd`` in float64; then
+    ``M = J R S`` is decomposed as ``U diag(σ) V^T`` in float64 (see ``method``); then
     ``R' = U`` with its last column negated where ``det U < 0`` (a rotation even when J is a
     reflection) and ``S' = σ``, so ``R' S'^2 R'^T = M M^T = J Σ J^T`` exactly.
 
@@ -90,8 +91,8 @@ def update_covariance(
         log_scales: [N, 3] log scales.
         jac: [N, 3, 3] local linear maps (Jacobians of the deformation).
         min_scale: absolute floor on the new scales before the log (never -inf).
-        method: the SVD (see :data:`SvdMethod`); "jacobi" is :func:`update_covariance_fast` in
-            float64.
+        method: the SVD (see :data:`SvdMethod`); "jacobi" and "auto" are
+            :func:`update_covariance_fast` in float64.
 
     Returns:
         quats: [N, 4] unit wxyz quaternions of R', canonical sign (w >= 0).
@@ -102,7 +103,7 @@ def update_covariance(
     _check_update_args(quats, log_scales, jac)
     _check_min_scale(min_scale)
     out_dtype = torch.promote_types(torch.promote_types(quats.dtype, log_scales.dtype), jac.dtype)
-    if _use_jacobi(method, jac.device):
+    if _use_jacobi(method):
         f64 = torch.float64
         new_q, new_s = update_covariance_fast(quats.to(f64), log_scales.to(f64), jac.to(f64), min_scale)
         return new_q.to(out_dtype), new_s.to(out_dtype)
@@ -132,13 +133,14 @@ def polar_rotation(jac: Tensor, method: SvdMethod = "auto") -> Tensor:
 
     Args:
         jac: [..., 3, 3] matrices. Non-finite matrices give the identity.
-        method: the SVD (see :data:`SvdMethod`); "jacobi" is :func:`polar_rotation_fast` in float64.
+        method: the SVD (see :data:`SvdMethod`); "jacobi" and "auto" are :func:`polar_rotation_fast`
+            in float64.
 
     Returns:
         [..., 3, 3] rotations in J's dtype.
     """
     check_mat3("J", jac)
-    if _use_jacobi(method, jac.device):
+    if _use_jacobi(method):
         flat = jac.reshape(-1, 3, 3).to(torch.float64)
         return polar_rotation_fast(flat).reshape(jac.shape).to(jac.dtype)
     m = jac.to(torch.float64)
