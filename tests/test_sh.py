@@ -37,8 +37,8 @@ def _random(n: int, degree: int, seed: int, dtype=F64, device="cpu"):
 @pytest.mark.parametrize(
     "dtype, num_dirs, tol",
     [
-        (F64, NUM_DIRECTIONS, 1e-10),
-        (F64, NUM_DIRECTIONS_FAST, 1e-10),
+        (F64, NUM_DIRECTIONS, 1e-13),
+        (F64, 32, 1e-13),
         (torch.float32, NUM_DIRECTIONS_FAST, 1e-5),
     ],
 )

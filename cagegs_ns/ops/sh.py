@@ -22,8 +22,11 @@ import math
 import torch
 from torch import Tensor
 
-NUM_DIRECTIONS = 32
-"""Sample directions of the reference path (Fibonacci sphere; cond(Y_3(E)) = 1.14)."""
+NUM_DIRECTIONS = 12
+"""Sample directions of the float64 reference path (Fibonacci sphere; cond(Y_l(E)) = 1.03, 1.32
+and 3.2 for bands 1-3, so rounding stays at ~1e-15 relative). 32 directions (cond 1.14) give the
+same coefficients to 2e-15 and take three times as long on a CPU (200k Gaussians: 1.5 s against
+0.45 s on 2 cores)."""
 
 NUM_DIRECTIONS_FAST = 12
 """Sample directions of the fast path (Fibonacci sphere; cond(Y_3(E)) = 3.2, float32-safe)."""
