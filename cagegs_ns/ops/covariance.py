@@ -8,12 +8,14 @@ The reference path (:func:`update_covariance`, :func:`polar_rotation`) runs in f
 Jacobi SVD below on every device: batched 3x3 SVDs are slow in cuSOLVER and in LAPACK (200k
 Gaussians on 2 CPU cores: 0.65 s against 2.2 s for both SVDs of the reference path), in float64
 the two agree to ~2e-14 in covariance and ~6e-14 in the polar rotation, and Jacobi keeps thin
-scales more accurately. ``method="torch"`` keeps ``torch.linalg.svd`` for comparison. The fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`)
-is a branch-free one-sided (Hestenes) Jacobi SVD with a fixed number of sweeps, meant for float32
-on GPU (the viewer's λ slider). One-sided Jacobi works on ``M = (J R) S`` itself, never on
-``M^T M``, so it keeps the relative accuracy of small singular values of such column-scaled
-matrices (Demmel & Veselić 1992): a Gaussian a million times thinner than it is wide keeps its
-thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T`` cannot do.
+scales more accurately. ``method="torch"`` keeps ``torch.linalg.svd`` for comparison. The fast
+path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`) is a branch-free one-sided
+(Hestenes) Jacobi SVD with a fixed number of sweeps, meant for float32 on GPU (the viewer's λ
+slider); in float64 it is the reference path's SVD. One-sided Jacobi works on ``M = (J R) S``
+itself, never on ``M^T M``, so it keeps the relative accuracy of small singular values of such
+column-scaled matrices (Demmel & Veselić 1992): a Gaussian a million times thinner than it is
+wide keeps its thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T``
+cannot do.
 
 Against the float64 reference the float32 fast path keeps covariances and scales to within 1e-5
 relative (tested); its speed is in ``benchmarks/bench_slider.py``.

@@ -154,8 +154,8 @@ def rotate_sh(features_rest: Tensor, rotmats: Tensor, num_dirs: int = NUM_DIRECT
     Args:
         features_rest: [N, K-1, 3] SH coefficients of bands 1..d (gsplat ordering, see module).
         rotmats: [N, 3, 3] rotations (det +1; e.g. the polar rotation of each Gaussian's J).
-        num_dirs: sample directions E; :data:`NUM_DIRECTIONS` (float64 reference, exact to
-            rounding) or :data:`NUM_DIRECTIONS_FAST` (cheaper, for float32).
+        num_dirs: sample directions E; :data:`NUM_DIRECTIONS` (the float64 reference, exact to
+            rounding) and :data:`NUM_DIRECTIONS_FAST` (float32) are both 12.
 
     Returns:
         [N, K-1, 3] rotated coefficients in ``features_rest``'s dtype (computed in the promoted
