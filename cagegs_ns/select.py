@@ -34,6 +34,7 @@ nerfstudio's arithmetic in the means' dtype.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -47,6 +48,10 @@ from cagegs_ns.errors import CageGSError
 UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")
 SUPPORT_THICKER = (1.0, 2.0, 4.0, 6.0)
 """Multiples of ``plane_threshold`` tried in turn for the support layer, until one finds a plane."""
+SUPPORT_PASSES = ((3.0, 0.4), (2.0, 0.6))
+"""(layer contrast, low fraction) of :func:`fit_support_plane` tried in turn, each with every thickness:
+the second finds a soft support under an object that fills its box (the object's base sits in the slab
+right above the layer, and the box reaches deep into the support's noisy underside)."""
 _ANY_TILT_DEG = 55.0
 """Every direction lies within this angle (> arccos(1/√3) = 54.7°) of one of the six box axes."""
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -690,9 +695,12 @@ def select_object(
     plane = None
     if settings.support == "auto":
         # a soft support (a mattress, a cushion) is a thick layer: thicker inlier slabs in turn
-        for factor in SUPPORT_THICKER:
+        for (contrast, low), factor in itertools.product(SUPPORT_PASSES, SUPPORT_THICKER):
             threshold = min(settings.plane_threshold * factor, 0.45)
-            plane = fit_support_plane(pts_in, box, settings.support_up, threshold=threshold, seed=seed)
+            plane = fit_support_plane(
+                pts_in, box, settings.support_up, threshold=threshold, low_fraction=low,
+                layer_contrast=contrast, seed=seed,
+            )  # fmt: skip
             if plane is not None:
                 break
     warnings: list[str] = []

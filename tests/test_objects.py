@@ -148,7 +148,12 @@ def test_fruit_selection_is_the_fruit_on_its_support(fruit, fruit_run):
     centre = torch.tensor(rep["box"]["center"], dtype=torch.float64)
     assert float((centre - torch.tensor(rep["look_at"], dtype=torch.float64)).norm()) < 0.5
     assert rep["up_from_cameras"] == "z"  # the cameras look down on the fruit: the support is below
-    assert scene.plane is None or float(scene.plane.normal[2]) > 0.8
+    # the mattress is a thick, soft layer right under the fruit: it is found and stays put
+    assert scene.plane is not None and float(scene.plane.normal[2]) > 0.8
+    support, moving = scene.support, scene.moving
+    assert int(support.sum()) > 1_000
+    heights = scene.plane.height(fruit.means.double())
+    assert float(heights[moving].median()) > 2 * scene.plane.tolerance  # the fruit stands above it
     inside = scene.box.within(fruit.means)
     assert float(inside.double().mean()) < 0.15
     assert int(scene.moving.sum()) > 1_000
