@@ -192,6 +192,33 @@ def test_tiled_rasteriser_equals_the_whole_image_one(fid):
     assert torch.allclose(whole[0], tiled[0], atol=1e-6) and torch.allclose(whole[1], tiled[1], atol=1e-6)
 
 
+def test_antialiased_reference_scales_a_small_gaussians_opacity_as_gsplat(fid):
+    """Mip-Splatting's 2D filter (gsplat's 'antialiased' mode): a Gaussian of screen variance v pixels²
+    along both axes is drawn with variance v + ε and its opacity times sqrt(v² / (v + ε)²); the
+    classic mode draws the same footprint at full opacity."""
+    from cagegs_ns.eval.cameras import orbit_cameras
+
+    cams = orbit_cameras(1, np.zeros(3), 4.0, 40.0, 33, 33)
+    vm, ks = fid._camera_matrices(cams, torch.device("cpu"))
+    fx = float(ks[0][0, 0])
+    sigma_px = 0.4
+    args = (
+        torch.zeros(1, 3),
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+        torch.full((1, 3), sigma_px * 4.0 / fx),  # the centre is 4 from the camera: sigma_px pixels
+        torch.tensor([0.9]),
+        torch.full((1, 1, 3), 1.0),
+    )
+    classic = fid._reference_rasterize(*args, vm[0], ks[0], 33, 33)[1]
+    aa = fid._reference_rasterize(*args, vm[0], ks[0], 33, 33, antialiased=True)[1]
+    v = sigma_px**2
+    assert float(classic.max()) == pytest.approx(0.9, rel=1e-3)  # the pixel centre is on the mean
+    assert float(aa.max()) == pytest.approx(0.9 * v / (v + 0.3), rel=1e-3)
+    seen = aa > 0.02  # the same footprint (up to the 1/255 cut-off, which a lower opacity reaches sooner)
+    assert int(seen.sum()) >= 5
+    assert torch.allclose((aa / aa.max())[seen], (classic / classic.max())[seen], atol=1e-6)
+
+
 def test_affine_map_is_exact_for_the_cage_and_its_mvc_map(fid):
     from cagegs_ns.cage.template import icosphere
     from cagegs_ns.types import Cage

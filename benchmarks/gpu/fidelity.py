@@ -513,9 +513,11 @@ def _camera_matrices(cameras: CameraSet, device: torch.device) -> tuple[torch.Te
 
 
 def _reference_rasterize(
-    means, quats, scales, opacities, coeffs, viewmat, k, width, height, eps2d=0.3, tile=16, chunk=4096
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """gsplat's 'classic' rasterisation of one camera in plain PyTorch (CPU dry runs and tests).
+    means, quats, scales, opacities, coeffs, viewmat, k, width, height, eps2d=0.3, tile=16, chunk=4096,
+    antialiased=False,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """gsplat's 'classic' (or, with ``antialiased``, 'antialiased') rasterisation of one camera in plain
+    PyTorch (CPU dry runs and tests).
 
     The image is drawn in tiles of ``tile``² pixels; each tile blends, front to back in chunks of
     ``chunk``, only the Gaussians whose ellipse of visible alpha (opacity·exp(−m/2) ≥ 1/255, the
@@ -542,13 +544,18 @@ def _reference_rasterize(
     m3 = vm[:3, :3] @ rot
     cov_c = m3 @ torch.diag_embed(s * s) @ m3.transpose(1, 2)
     cov2 = jac @ cov_c @ jac.transpose(1, 2) + eps2d * torch.eye(2, dtype=f64)
+    opac = opacities[ok].to(f64)
+    if antialiased:  # gsplat's compensation: det of the footprint before the filter over after it
+        det_blur = torch.linalg.det(cov2)
+        opac = opac * torch.sqrt(
+            torch.clamp_min(torch.linalg.det(cov2 - eps2d * torch.eye(2, dtype=f64)) / det_blur, 0.0)
+        )
     prec = torch.linalg.inv(cov2)
     mu2 = torch.stack([fx * x / z + cx, fy * y / z + cy], 1)
     campos = -vm[:3, :3].T @ vm[:3, 3]
     dirs = means.to(f64)[ok] - campos
     degree = math.isqrt(coeffs.shape[1]) - 1
     color = torch.clamp_min((sh_basis(dirs, degree)[..., None] * coeffs[ok].to(f64)).sum(1) + 0.5, 0.0)
-    opac = opacities[ok].to(f64)
     # the ellipse where alpha >= 1/255: Mahalanobis m <= 2 ln(255 o); its bounding box
     mmax = 2.0 * torch.log(255.0 * opac)
     half = torch.sqrt(mmax[:, None] * torch.stack([cov2[:, 0, 0], cov2[:, 1, 1]], 1))
@@ -588,6 +595,13 @@ def _reference_rasterize(
     return rgb.float(), (1 - trans_img).float()
 
 
+RASTERIZE_MODE = "classic"
+"""gsplat's rasterize_mode for every splat render: the source run's (``classic``, splatfacto's default,
+or ``antialiased``: Mip-Splatting's 2D filter, which scales each Gaussian's opacity by
+sqrt(det Σ₂ / det(Σ₂ + εI)) so that its footprint may change without brightening or thinning);
+:func:`evaluate` sets it from the run's config."""
+
+
 @torch.no_grad()
 def render_splats(
     splats: Splats, cameras: CameraSet, background: tuple[float, float, float], device: torch.device
@@ -615,13 +629,14 @@ def render_splats(
                 means=g.means, quats=quats, scales=scales, opacities=opac, colors=coeffs,
                 viewmats=viewmats[i : i + 1], Ks=ks[i : i + 1], width=cameras.width, height=cameras.height,
                 packed=False, near_plane=0.01, far_plane=1e10, render_mode="RGB", sh_degree=g.sh_degree,
-                sparse_grad=False, absgrad=False, rasterize_mode="classic",
+                sparse_grad=False, absgrad=False, rasterize_mode=RASTERIZE_MODE,
             )  # fmt: skip
             rgb, a = render[0].float().cpu(), alpha[0, ..., 0].float().cpu()
         else:
             rgb, a = _reference_rasterize(
-                g.means, quats, scales, opac, coeffs, viewmats[i], ks[i], cameras.width, cameras.height
-            )
+                g.means, quats, scales, opac, coeffs, viewmats[i], ks[i], cameras.width, cameras.height,
+                antialiased=RASTERIZE_MODE == "antialiased",
+            )  # fmt: skip
         rgbs.append(torch.clamp(rgb + (1 - a[..., None]) * bg, 0.0, 1.0))
         accs.append(a)
     return torch.stack(rgbs), torch.stack(accs)
@@ -1005,6 +1020,8 @@ def run_schedule(config: Path) -> dict:
 
     out = {"planned_steps": field_("max_num_iterations"), "resolution_schedule": field_("resolution_schedule"),
            "num_downscales": field_("num_downscales"), "stop_split_at": field_("stop_split_at")}  # fmt: skip
+    mode = re.search(r"^\s*rasterize_mode: (\w+)\s*$", text, re.M)
+    out["rasterize_mode"] = mode.group(1) if mode else None
     if out["resolution_schedule"] is not None and out["num_downscales"] is not None:
         out["full_resolution_step"] = out["resolution_schedule"] * out["num_downscales"]
     return {k: v for k, v in out.items() if v is not None}
@@ -1100,6 +1117,9 @@ def evaluate(args: argparse.Namespace) -> dict:
 
         mesh = mesh.with_verts(points_to_run_frame(mesh.all_verts(), args.ceiling))
     splats, source = _load_source(args, mesh)
+    global RASTERIZE_MODE
+    RASTERIZE_MODE = args.rasterize_mode or source.get("rasterize_mode") or "classic"
+    source["rasterize_mode"] = RASTERIZE_MODE
     axis, up = _axes_of(mesh)
     cage_s = fit_template_around(splats, torch.from_numpy(mesh.all_verts()), margin=0.1)
     if not args.keep_outside:
@@ -1365,6 +1385,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="a train-view ceiling (dB, object mask) below this flags the source as not converged")  # fmt: skip
     e.add_argument("--finer-edge", type=float, default=0.0,
                    help="also score ours against the mesh refined to this edge length (normalised frame; 0: off)")  # fmt: skip
+    e.add_argument("--rasterize-mode", choices=("classic", "antialiased"), default=None,
+                   help="gsplat's rasterize_mode for the splats (default: the run's, else classic)")  # fmt: skip
     e.add_argument("--tag", default="", help="appended to the file names: fidelity_<gpu>_<tag>.json, ...")
     e.add_argument("--grids", action="store_true",
                    help="also write a picture grid per deformation (two views, every method, zooms, errors)")  # fmt: skip

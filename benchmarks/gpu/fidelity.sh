@@ -21,7 +21,9 @@
 # default data), WORK_DIR (datasets and runs, default /tmp/cagegs_fidelity; each setting has its own
 # folders), VIEWS (150), SIZE (512), ITERS (15000), TRAIN_SECONDS (3600), TEST_VIEWS (24),
 # RES_SCHEDULE (ITERS / 5; another value, e.g. splatfacto's 3000, is added to the file names),
-# FINER_EDGE (0.015: the mesh refined again for the finer ground truth; 0 turns it off), EVAL_ARGS
+# RASTERIZE_MODE (classic, splatfacto's default; antialiased trains and renders with Mip-Splatting's 2D
+# filter, added to the file names), FINER_EDGE (0.015: the mesh refined again for the finer ground
+# truth; 0 turns it off), EVAL_ARGS
 # (more evaluate options, e.g. --grids for a picture grid per deformation), WHEELS (folder of
 # moderngl and glcontext wheels installed when moderngl is missing; default .whl).
 set -uo pipefail
@@ -35,9 +37,12 @@ VIEWS=${VIEWS:-150} SIZE=${SIZE:-512} ITERS=${ITERS:-15000} TEST_VIEWS=${TEST_VI
 TRAIN_SECONDS=${TRAIN_SECONDS:-3600} FINER_EDGE=${FINER_EDGE:-0.015}
 # splatfacto doubles the training resolution twice, every RES_SCHEDULE steps: full size from 2/5 of ITERS
 RES_SCHEDULE=${RES_SCHEDULE:-$(( ITERS / 5 > 1 ? ITERS / 5 : 1 ))}
+RASTERIZE_MODE=${RASTERIZE_MODE:-classic}
 TAG=${VIEWS}v${SIZE}px
 OUT_TAG=${SIZE}px
 [ "$RES_SCHEDULE" -eq $(( ITERS / 5 > 1 ? ITERS / 5 : 1 )) ] || OUT_TAG=${SIZE}px_r$RES_SCHEDULE
+RUN_SUFFIX=""
+[ "$RASTERIZE_MODE" = classic ] || { OUT_TAG=${OUT_TAG}_$RASTERIZE_MODE; RUN_SUFFIX=_$RASTERIZE_MODE; }
 LOG=$OUT_DIR/fidelity_log.txt
 T0=$(date +%s)
 say() { echo "[$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
@@ -81,7 +86,7 @@ train() {  # name run-name: trains on $W/data_name_TAG into $W/runs/run-name/spl
     --vis tensorboard --logging.steps-per-log 500 --viewer.quit-on-train-completion True \
     --steps-per-eval-all-images 1000000 --steps-per-eval-batch 1000000 --steps-per-eval-image 1000000 \
     --pipeline.model.background-color black --pipeline.model.stop-split-at $(( ITERS / 2 )) \
-    --pipeline.model.resolution-schedule "$RES_SCHEDULE" \
+    --pipeline.model.resolution-schedule "$RES_SCHEDULE" --pipeline.model.rasterize-mode "$RASTERIZE_MODE" \
     nerfstudio-data --data "$W/data_${name}_$TAG" --orientation-method none --center-method none \
     --auto-scale-poses False --eval-mode all > "$W/train_$rn.log" 2>&1 &
   local pid=$! timed_out=0 waited=0
@@ -118,7 +123,7 @@ PY
 }
 names=() runs=()
 for spec in $MESHES; do
-  name=${spec%%=*}; rn=${name}_${TAG}_${ITERS}_r$RES_SCHEDULE; names+=("$name"); runs+=("$rn")
+  name=${spec%%=*}; rn=${name}_${TAG}_${ITERS}_r$RES_SCHEDULE$RUN_SUFFIX; names+=("$name"); runs+=("$rn")
   if ! ls "$W/runs/$rn/splatfacto/src/nerfstudio_models/"step-*.ckpt > /dev/null 2>&1; then train "$name" "$rn" >> "$LOG" 2>&1 & fi
 done
 wait

@@ -251,6 +251,14 @@ def cmd_part(args) -> None:
             views=p["views"],
             psnr_outside_object=p.get("psnr_outside_object"),
         )
+    rc_file = Path(args.export_rc) if args.export_rc else None
+    if rc_file is not None and rc_file.is_file():
+        out["export_exit_code"] = int(rc_file.read_text().strip() or -1)
+        plys = sorted(Path(args.export).glob("*.ply")) if args.export else []
+        if plys:
+            from cagegs_ns.io.ply import read_gaussian_ply
+
+            out["export_num_gaussians"] = read_gaussian_ply(plys[0]).num
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(json.dumps({k: v for k, v in out.items() if k != "guard"}))
 
@@ -258,9 +266,16 @@ def cmd_part(args) -> None:
 def cmd_results(args) -> None:
     import platform
 
-    parts = [json.loads(Path(p).read_text()) for p in args.parts if Path(p).is_file()]
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else platform.processor() or "cpu"
-    out = {"benchmark": "real_captures", "machine": {"gpu": gpu, "torch": torch.__version__},
+    parts, machine = [], None
+    for p in args.parts:  # a part of one run, or the results of an earlier call (their runs)
+        if Path(p).is_file():
+            loaded = json.loads(Path(p).read_text())
+            parts.extend(loaded["runs"] if "runs" in loaded else [loaded])
+            machine = machine or loaded.get("machine")
+    if machine is None:
+        gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else platform.processor() or "cpu"
+        machine = {"gpu": gpu, "torch": torch.__version__}
+    out = {"benchmark": "real_captures", "machine": machine,
            "train_iterations": args.iterations, "runs": parts}  # fmt: skip
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {args.out}: {len(parts)} runs")
@@ -286,6 +301,8 @@ def main() -> None:
     q = sub.add_parser("part")
     for name in ("out", "source", "target", "rc", "source_config", "run", "psnr", "log"):
         q.add_argument(name)
+    q.add_argument("--export", default="", help="the folder ns-export gaussian-splat wrote into")
+    q.add_argument("--export-rc", default="", help="a file holding ns-export's exit code")
     r = sub.add_parser("results")
     r.add_argument("out")
     r.add_argument("--iterations", type=int, default=3000)

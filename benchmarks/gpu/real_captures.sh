@@ -13,7 +13,10 @@
 # 3. ns-render dataset of the train split of the source and of every deformed run;
 # 4. per deformed run: the Gaussians outside the selection box compared bitwise with the source,
 #    and the PSNR against the source render of the pixels whose rays miss the box;
-# 5. contact sheets (8 training views; rows: source, then each target).
+# 5. ns-export gaussian-splat of every deformed run (its exit code and Gaussian count recorded);
+# 6. contact sheets (8 training views; rows: source, then each target).
+# CAPTURES (default "lego fruit") picks the captures; results of separate calls merge with
+# `real_captures.py results ALL.json A/real_captures.json B/real_captures.json`.
 # OUT_DIR gets: real_captures.json (for benchmarks/results), real_captures_lego.jpg,
 # real_captures_fruit.jpg, real_captures_log.txt, real_captures_silhouettes.png.
 set -u
@@ -40,7 +43,7 @@ TRAIN_FLAGS=(--max-num-iterations "$ITERS" --steps-per-save "$ITERS" --save-only
   --vis tensorboard --viewer.quit-on-train-completion True
   --steps-per-eval-all-images 1000000 --steps-per-eval-batch 1000000 --steps-per-eval-image 1000000)
 PARTS=()
-for NAME in lego fruit; do
+for NAME in ${CAPTURES:-lego fruit}; do
   if [ "$NAME" = lego ]; then PARSER=(blender-data --data "$DATA/multiview/lego")
   else PARSER=(nerfstudio-data --data "$DATA/multiview/fruit_mattress"); fi
   SRC=$WORK/runs/$NAME/splatfacto/src/config.yml
@@ -73,11 +76,14 @@ for NAME in lego fruit; do
           "$DEF/deform_report.json" "$PSNR"
         ROWS+=(--row "$LABEL=$WORK/renders/$NAME/$LABEL")
       }
+      run ns-export gaussian-splat --load-config "$DEF/config.yml" --output-dir "$WORK/export/$NAME/$LABEL"
+      echo $? > "$WORK/$NAME.$LABEL.export_rc"
     else
       say "refused or failed ($RC): $LABEL"
       DEF=""
     fi
-    run $PY $HELP part "$WORK/$NAME.$LABEL.part.json" "$NAME" "$LABEL" "$RC" "$SRC" "$DEF" "$PSNR" "$DLOG"
+    run $PY $HELP part "$WORK/$NAME.$LABEL.part.json" "$NAME" "$LABEL" "$RC" "$SRC" "$DEF" "$PSNR" "$DLOG" \
+      --export "$WORK/export/$NAME/$LABEL" --export-rc "$WORK/$NAME.$LABEL.export_rc"
     PARTS+=("$WORK/$NAME.$LABEL.part.json")
   done
   run $PY $HELP sheet "$OUT_DIR/real_captures_$NAME.jpg" --views 8 "${ROWS[@]}"
