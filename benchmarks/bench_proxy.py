@@ -105,7 +105,8 @@ def bench_size(size: str, args, work: Path, run_config: Path, device: torch.devi
         source=Source(config=run_config),
         target=Target(text=args.prompt),
         proxy=settings,
-        output=Output(output_dir=work / f"runs_{size}", timestamp=f"bench_{size}"),
+        # random weights give a random proxy: time the whole job even when the guard would refuse it
+        output=Output(output_dir=work / f"runs_{size}", timestamp=f"bench_{size}", force=True),
         runtime=Runtime(device=device.type, progress=False),
     )
     if args.learn_steps is not None:

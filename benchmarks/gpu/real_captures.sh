@@ -15,7 +15,7 @@
 #    and the PSNR against the source render of the pixels whose rays miss the box;
 # 5. ns-export gaussian-splat of every deformed run (its exit code and Gaussian count recorded);
 # 6. contact sheets (8 training views; rows: source, then each target).
-# CAPTURES (default "lego fruit") picks the captures; results of separate calls merge with
+# CAPTURES (default "lego fruit") picks the captures, EXPORT (default: all) the targets exported; results of separate calls merge with
 # `real_captures.py results ALL.json A/real_captures.json B/real_captures.json`.
 # OUT_DIR gets: real_captures.json (for benchmarks/results), real_captures_lego.jpg,
 # real_captures_fruit.jpg, real_captures_log.txt, real_captures_silhouettes.png.
@@ -76,8 +76,10 @@ for NAME in ${CAPTURES:-lego fruit}; do
           "$DEF/deform_report.json" "$PSNR"
         ROWS+=(--row "$LABEL=$WORK/renders/$NAME/$LABEL")
       }
-      run ns-export gaussian-splat --load-config "$DEF/config.yml" --output-dir "$WORK/export/$NAME/$LABEL"
-      echo $? > "$WORK/$NAME.$LABEL.export_rc"
+      if [ -z "${EXPORT:-}" ] || [[ " $EXPORT " == *" $LABEL "* ]]; then
+        run ns-export gaussian-splat --load-config "$DEF/config.yml" --output-dir "$WORK/export/$NAME/$LABEL"
+        echo $? > "$WORK/$NAME.$LABEL.export_rc"
+      fi
     else
       say "refused or failed ($RC): $LABEL"
       DEF=""
