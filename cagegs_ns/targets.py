@@ -1,4 +1,4 @@
-"""Target shapes (DESIGN.md §9) and source samples for cage learning.
+"""Target shapes (docs/design.md, "Targets") and source samples for cage learning.
 
 ``load_target`` reads a mesh, a point cloud or a 3DGS model and returns surface samples, brought
 into a y-up frame and turned about +y like ``pairs.json``'s protocol:
@@ -638,8 +638,8 @@ def kth_neighbour_distance(points: Tensor, k: int, tree: bool | None = None) -> 
 
     ``tree`` (default: on the CPU) asks scipy's k-d tree; otherwise the exhaustive search of
     :func:`cagegs_ns.ops.chamfer.knn_indices` runs on the points' device in float64 and the k + 1
-    candidates' distances are taken exactly (on a GPU: milliseconds for the samples of a job, and
-    no scipy import, which costs a fresh process half a second).
+    candidates' distances are taken exactly (on a GPU this also spares a fresh process the scipy
+    import).
     """
     if tree if tree is not None else points.device.type == "cpu":
         from scipy.spatial import cKDTree

@@ -14,7 +14,8 @@ a fixed count, and only there (the order of parallel sums depends on the count).
 
 Why it matters: cage learning runs many small parallel regions a step, and each one waits for its
 slowest thread. On cores that another process also uses, a thread that is switched out holds up
-all the others, so two threads on two shared cores can be an order of magnitude slower than one.
+all the others, so two threads on two shared cores can be much slower than one
+(``benchmarks/bench_contention.py`` measures it).
 
 :class:`Background` runs one function in a thread of its own, for work that overlaps the job's
 next stages (the report figure while the Gaussians are deformed and the run is written).

@@ -1,6 +1,6 @@
 """Core data types.
 
-Conventions (see DESIGN.md §2):
+Conventions (docs/design.md):
     N gaussians, P sampled points, V cage vertices, F cage faces.
     quats are wxyz (not necessarily unit in a checkpoint; normalise on read),
     scales are log, opacities are logit, features_rest uses gsplat/nerfstudio real-SH ordering

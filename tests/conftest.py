@@ -1,4 +1,5 @@
-"""Shared fixtures: an offline TORCH_HOME, the shared data folder, and one real splatfacto example run."""
+"""Shared fixtures: an offline TORCH_HOME, the shared data folder, and one procedural example run in
+splatfacto's stock format."""
 
 from __future__ import annotations
 
@@ -64,13 +65,14 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def example_run(tmp_path_factory, alexnet_stub) -> Path:
-    """config.yml of a real splatfacto run (stock format, 2,000 procedural Gaussians, SH degree 3).
+    """config.yml of an untrained splatfacto run in nerfstudio's stock format: 2,000 procedural
+    Gaussians (SH degree 3), not a trained model.
 
-    Writing it needs no AlexNet weights; `alexnet_stub` is for the tests that build models from it.
-
-    Written once per session by `cagegs_ns.ns.example_run.make_example_run` like a trained run
-    (step 29999, Adam state, numpy learning rates, as `ns-train` writes them); tests must not modify
-    it.
+    Written once per session by `cagegs_ns.ns.example_run.make_example_run`: nerfstudio sets up a
+    stock splatfacto model, the procedural Gaussians replace its parameters, one zero-gradient
+    optimizer step gives the checkpoint Adam state and numpy learning rates as `ns-train` writes
+    them, and it is saved labelled step 29999 (no training step is run). Writing it needs no AlexNet
+    weights; `alexnet_stub` is for the tests that build models from it. Tests must not modify it.
     """
     pytest.importorskip("nerfstudio")
     from cagegs_ns.ns.example_run import make_example_run

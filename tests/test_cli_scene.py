@@ -166,7 +166,8 @@ def test_rotated_obb_matches_ns_export_mask(scene_ply):
 
 @pytest.fixture(scope="module")
 def example_scene_run(tmp_path_factory):
-    """A real splatfacto run holding the built-in example scene (chair, floor, wall, crate)."""
+    """An untrained splatfacto run (stock format, step 0) holding the built-in example scene: 8,000
+    procedural Gaussians (chair, floor, wall, crate)."""
     pytest.importorskip("nerfstudio")
     from cagegs_ns.example import make_procedural_scene
     from cagegs_ns.ns.example_run import make_example_run

@@ -1,4 +1,6 @@
-"""Learn a cage pair (C_s, C_s→t) that carries a source point set onto a target (DESIGN.md §4).
+"""Learn a cage pair (C_s, C_s→t) that carries a source point set onto a target.
+
+The method: docs/design.md, "The cage pair and λ".
 
 The network of :mod:`cagegs_ns.cage.network` is optimised for one pair (no pre-training) with
 Adam on the losses of :mod:`cagegs_ns.cage.losses`. Learning happens in NeuralCage's normalised

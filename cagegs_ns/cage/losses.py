@@ -1,4 +1,4 @@
-"""Loss terms for learning a cage pair (NeuralCage, Yifan et al. CVPR 2020; DESIGN.md §4).
+"""Loss terms for learning a cage pair (NeuralCage, Yifan et al. CVPR 2020).
 
 Every function takes points in the normalised learning frame (see ``cagegs_ns.cage.learn``).
 
@@ -132,8 +132,9 @@ _SYNC_FREE: ContextVar[bool] = ContextVar("cagegs_sync_free_3x3", default=False)
 def sync_free_3x3(enabled: bool = True) -> Iterator[None]:
     """Within the block, CUDA tensors take the sync-free 3x3 kernels (closed-form eigenvectors,
     adjugate inverse iteration) instead of ``eigh`` / ``solve``. Cage learning turns this on
-    when it captures its steps as CUDA graphs; eager CUDA steps are faster with the solvers
-    (H100, 500 steps: 8.7 s against 11.0 s), a replayed graph with these kernels takes 2.2 s."""
+    when it captures its steps as CUDA graphs (replayed, they are the fastest way to learn on
+    CUDA); eager CUDA steps keep the solvers, which are faster there. The step modes are timed by
+    ``benchmarks/bench_learn_modes.py``."""
     token = _SYNC_FREE.set(enabled)
     try:
         yield
@@ -433,7 +434,7 @@ def fused_patch_terms(
     """The per-point terms of :func:`normal_loss` and :func:`point_to_surface_loss` (their means are
     the losses) by one fused kernel of :mod:`cagegs_ns.ops.native`, on the sync-free path's
     formulas (closed-form eigenvector, two adjugate inverse-iteration steps): one launch forward and
-    a few backward for what autograd runs as about 350 small kernels. ``normals`` replaces the
+    a few backward for what autograd runs as hundreds of small kernels. ``normals`` replaces the
     source patches' normals (as :func:`normal_loss`'s caller may); the kernel must be available
     (:func:`cagegs_ns.ops.native.available`).
 

@@ -1,4 +1,4 @@
-"""NeuralCage-style network that predicts a source cage and its deformation (DESIGN.md §4).
+"""NeuralCage-style network that predicts a source cage and its deformation (docs/design.md).
 
 Layout (Yifan et al., CVPR 2020, ``NetworkFull`` with the PointNet encoder and per-vertex
 decoders):

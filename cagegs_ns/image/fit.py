@@ -1,4 +1,4 @@
-"""Fit the deformed cage to target silhouettes (image targets, DESIGN.md §9).
+"""Fit the deformed cage to target silhouettes (image targets).
 
 The source cage C is fixed; the deformed cage C' = C + δ is optimised with Adam on the vertex
 offsets δ [V, 3]. Every step renders the alpha of the deformed source Gaussians (μ' = φ C',

@@ -5,8 +5,8 @@ spatial gradients ∇φ(μ) [V, 3] are constants, and the deformation is *linear
 cage C' [V, 3]:
 
     μ'(C') = Σ_i φ_i C'_i              (the deformed centre)
-    J(C')  = Σ_i C'_i ⊗ ∇φ_i           (its exact Jacobian ∂μ'/∂μ, DESIGN.md §6)
-    Σ'(C') = (J R S)(J R S)ᵀ           (the deformed covariance, DESIGN.md §7)
+    J(C')  = Σ_i C'_i ⊗ ∇φ_i           (its exact Jacobian ∂μ'/∂μ)
+    Σ'(C') = (J R S)(J R S)ᵀ           (the deformed covariance)
 
 So a renderer fed with μ' and Σ' passes gradients straight into C'. φ and ∇φ are computed once,
 in float64, with forward-mode AD (three JVPs per chunk of points).

@@ -1,4 +1,4 @@
-"""Image and text targets for ``ns-cage-deform`` (the functions ``pipeline.py`` calls).
+"""Image and text targets for ``ns-cage-deform`` (the functions the job's stages call).
 
 Three outcomes for the target options:
 
@@ -11,11 +11,11 @@ Three outcomes for the target options:
   run) or ``--target-camera-json cam.json ...``: the deformed cage is fitted to the silhouettes
   (:func:`run_silhouette_fit`); no cage network is learned.
 
-Call order in ``pipeline.py`` (all errors are :class:`cagegs_ns.errors.CageGSError`, one line):
+Call order in the job's stages (all errors are :class:`cagegs_ns.errors.CageGSError`, one line):
 
-1. ``plan_job``: ``kind = classify_target(...)`` (cheap checks only).
-2. ``deform``: ``resolved = resolve_image_or_text_target(...)``: a ``Path`` (proxy/shape: pass it
-   to ``load_target`` as usual) or an :class:`ImageTargetSpec` (load masks and cameras).
+1. ``plan``: ``kind = classify_target(...)`` (cheap checks only).
+2. ``resolve_target``: ``resolved = resolve_image_or_text_target(...)``: a ``Path`` (proxy/shape:
+   pass it to ``load_target`` as usual) or an :class:`ImageTargetSpec` (load masks and cameras).
 3. For an :class:`ImageTargetSpec`, after loading the source: ``fit = run_silhouette_fit(splats,
    spec, ...)``; use ``fit.cage_src``, ``fit.cage_dst`` as the cage pair, put ``fit.report_json``
    into the report and ``fit.png`` into the run as ``deform_report.png``.

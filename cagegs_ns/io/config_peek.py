@@ -1,7 +1,7 @@
 """Read a nerfstudio config.yml as plain data, without importing nerfstudio.
 
 nerfstudio dumps its configs with python object tags (``!!python/object:...``). Constructing
-them needs nerfstudio (about 9 s to import). For validating inputs and reading a few fields we
+them needs nerfstudio (a slow import). For validating inputs and reading a few fields we
 only need the data, so this loader turns every python tag into a plain dict (with the tag kept
 under ``__tag__``). Writing configs goes through :mod:`cagegs_ns.ns.config_io` instead.
 """

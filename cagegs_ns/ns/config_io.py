@@ -295,8 +295,8 @@ def _make_data_absolute(node: Any) -> None:
 def compose_config(text: str) -> Any:
     """The YAML node tree of a config.yml (python tags kept as tags; nothing is constructed).
 
-    libyaml's parser composes it where PyYAML was built with it (about 5x faster than the pure
-    Python one; the same nodes)."""
+    libyaml's parser composes it where PyYAML was built with it (faster than the pure Python one;
+    the same nodes)."""
     import yaml
 
     try:

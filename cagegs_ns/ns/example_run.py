@@ -104,7 +104,8 @@ def make_example_run(
     splats: Splats | None = None,
     like_trained: bool = False,
 ) -> Path:
-    """Write a dataset and a real splatfacto run holding the procedural Gaussians, on the CPU.
+    """Write a dataset and a splatfacto run in nerfstudio's stock format holding given Gaussians, on
+    the CPU.
 
     Layout: `<root>/data/` (transforms.json, images/) and
     `<output_dir>/<experiment_name>/splatfacto/<timestamp>/` (config.yml, dataparser_transforms.json,

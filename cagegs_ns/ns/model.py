@@ -2,14 +2,14 @@
 
 A run written by `ns-cage-deform` stores, next to the six `gauss_params.*` (the Gaussians at the
 run's λ), the source Gaussians and the deformation at λ = 1 as `cage_*` buffers. Because mean value
-coordinates are linear in the cage (DESIGN §4), every λ follows without any MVC:
+coordinates are linear in the cage (docs/design.md), every λ follows without any MVC:
 
     μ(λ) = λ·μ' + (1−λ)·μ,    J(λ) = λ·J + (1−λ)·I,
 
-and the covariance and SH colour follow from J(λ) as in DESIGN §7. The viewer gets a λ slider, a
-"Show cages" checkbox (source and current-λ cages as wireframes) and a "Write run at current λ"
-button. A checkpoint without `cage_*` buffers (plain splatfacto) loads as plain splatfacto, with the
-cage controls hidden.
+and the covariance and SH colour follow from J(λ) (`cagegs_ns.ops.deform`). The viewer gets a λ
+slider, a "Show cages" checkbox (source and current-λ cages as wireframes) and a "Write run at
+current λ" button. A checkpoint without `cage_*` buffers (plain splatfacto) loads as plain
+splatfacto, with the cage controls hidden.
 
 The viewer controls are `cagegs_ns.ns.viewer_gui.CageViewerGui` (a mixin of this model); the λ update
 is `cagegs_ns.cage.lambda_state.LambdaState`.
@@ -66,7 +66,7 @@ class CageGSModelConfig(SplatfactoModelConfig):
     CPU."""
     slider_cuda_graph: bool = True
     """On CUDA with the float32 update, capture the λ update once as a CUDA graph and replay it on
-    every slider move (the eager update is launch-bound: ~2,800 small kernels)."""
+    every slider move (the eager update is launch-bound: thousands of small kernels)."""
     edit_handle_size: float = 0.012
     """Radius of the cage-vertex handles in the viewer, as a fraction of the source cage's diagonal."""
     edit_state_file: Optional[Path] = None

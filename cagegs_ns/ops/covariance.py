@@ -1,21 +1,22 @@
-"""The covariance update of deformed Gaussians and the polar rotation of their Jacobians (DESIGN.md §7).
+"""The covariance update of deformed Gaussians and the polar rotation of their Jacobians.
+
+Why an SVD of J·R·S: docs/design.md, "Covariance and colour".
 
 Conventions:
     Quaternions are wxyz. Scales are log scales. Rotation matrices act on column vectors, so a
     Gaussian's covariance is ``R diag(exp(s))^2 R^T``.
 
 The reference path (:func:`update_covariance`, :func:`polar_rotation`) runs in float64 with the
-Jacobi SVD below on every device: batched 3x3 SVDs are slow in cuSOLVER and in LAPACK (200k
-Gaussians on 2 CPU cores: 0.65 s against 2.2 s for both SVDs of the reference path), in float64
-the two agree to ~2e-14 in covariance and ~6e-14 in the polar rotation, and Jacobi keeps thin
-scales more accurately. ``method="torch"`` keeps ``torch.linalg.svd`` for comparison. The fast
-path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`) is a branch-free one-sided
+Jacobi SVD below on every device: batched 3x3 SVDs are slow in cuSOLVER and in LAPACK, in float64
+the two agree to within 1e-13 in covariance and 1e-12 in the polar rotation (tested), and Jacobi
+keeps thin scales more accurately. ``method="torch"`` keeps ``torch.linalg.svd`` for comparison. The
+fast path (:func:`update_covariance_fast`, :func:`polar_rotation_fast`) is a branch-free one-sided
 (Hestenes) Jacobi SVD with a fixed number of sweeps, meant for float32 on GPU (the viewer's λ
 slider); in float64 it is the reference path's SVD. One-sided Jacobi works on ``M = (J R) S``
 itself, never on ``M^T M``, so it keeps the relative accuracy of small singular values of such
-column-scaled matrices (Demmel & Veselić 1992): a Gaussian a million times thinner than it is
-wide keeps its thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T``
-cannot do.
+column-scaled matrices (Demmel & Veselić 1992): a Gaussian a million times thinner than it is wide
+keeps its thin scale to float32 precision, which an eigensolver on ``M^T M`` or ``J Σ J^T`` cannot
+do.
 
 Against the float64 reference the float32 fast path keeps covariances and scales to within 1e-5
 relative (tested); its speed is in ``benchmarks/bench_slider.py``.
@@ -34,8 +35,8 @@ DEFAULT_MIN_SCALE = 1e-10
 """Absolute floor for deformed scales (before the log), so collapsed axes never give -inf."""
 
 DEFAULT_JACOBI_SWEEPS = 5
-"""Sweeps of the fast 3x3 Jacobi SVD; 3x3 converges quadratically, 4 reach float32 precision on
-random and strongly graded inputs (measured), 5 leave a margin."""
+"""Sweeps of the fast 3x3 Jacobi SVD; 3x3 converges quadratically, so a few sweeps reach float32
+precision on random and strongly graded inputs, and 5 leave a margin."""
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))
 

@@ -1,6 +1,6 @@
 """The deformation pipeline on tensors: MVC + Jacobian field, then the Gaussians at any λ.
 
-Two stages (DESIGN.md §4-7):
+Two stages (docs/design.md explains why λ costs no MVC):
 
 1. :func:`compute_deformation` evaluates, once, the cage map at λ = 1 for every Gaussian centre:
    deformed centres μ' and Jacobians J = dμ'/dμ (float64, in chunks; only [N, 3] + [N, 3, 3]
@@ -440,11 +440,11 @@ def apply_deformation_fast(
 
     Same semantics; the maths runs in ``splats.means``' dtype (float32 on GPU): the covariance
     update and the polar rotation use a branch-free batched Jacobi SVD, the SH rotation
-    12 sample directions. Accuracy in float32 (measured against the float64 path): relative scale
-    error ~2e-6 (also for Gaussians 1e6 times thinner than wide), covariance ~2e-6 relative,
-    rotations ~2e-6, SH coefficients ~1e-6; float64 inputs give ~1e-11. Speed (one H100, 1M
-    Gaussians, SH degree 3, float32): 53 ms eagerly, most of it kernel launches; repeated updates
-    of the same Gaussians replay it as a CUDA graph with :class:`FastDeformGraph`.
+    12 sample directions. Against the float64 path (tested) float32 keeps the means to 1e-6 and
+    the covariances to 2e-5 relative (the thin scales too: :mod:`cagegs_ns.ops.covariance`),
+    float64 inputs the covariances to 1e-9. Most of its time goes to kernel launches, so repeated
+    updates of the same Gaussians replay it as a CUDA graph with :class:`FastDeformGraph`; its
+    speed is in ``benchmarks/bench_slider.py``.
 
     Args:
         splats: N source Gaussians (float32 or float64, any device).
@@ -524,7 +524,7 @@ def _fast_core(
 class FastDeformGraph:
     """:func:`apply_deformation_fast` of fixed Gaussians at any λ, captured once as a CUDA graph.
 
-    The eager update launches about 2,800 small kernels (two batched Jacobi SVDs and the SH
+    The eager update launches thousands of small kernels (two batched Jacobi SVDs and the SH
     rotation), so for interactive λ the launches, not the arithmetic, set the time. This class
     runs the update twice to warm up, captures it once with λ as a device scalar, and each call
     then writes λ and replays the graph: the same kernels on the same memory, no Python between

@@ -1,12 +1,12 @@
-"""Jacobians J = dμ'/dμ of the cage deformation μ'(x) = φ(x)·C' (DESIGN.md §6).
+"""Jacobians J = dμ'/dμ of the cage deformation μ'(x) = φ(x)·C' (docs/design.md, "The Jacobian").
 
 Exact path (:func:`exact_jacobian`): J for every point, in chunks, by automatic differentiation
 of the closed-form MVC. MVC is pointwise (point i's output depends on point i only), so the
 gradient of ``sum_i μ'_k(x_i)`` w.r.t. all points is row k of every point's J: three
-reverse-mode passes per chunk give the exact per-point Jacobians. (Reverse mode measured about 6×
-the cost of MVC itself on CPU; three forward-mode JVPs, ``torch.func.jvp``, 11-20×, with identical
-results.) The map is written as ``μ' = x + φ(x)·(C' - C)``, identical by linear
-precision, so an identity cage gives μ' = x and J = I exactly.
+reverse-mode passes per chunk give the exact per-point Jacobians (three forward-mode JVPs,
+``torch.func.jvp``, give identical results at a higher cost). The map is written as
+``μ' = x + φ(x)·(C' - C)``, identical by linear precision, so an identity cage gives μ' = x and
+J = I exactly.
 
 Points the MVC snaps onto the cage surface (on a vertex, or within ~1e-7 of a face: where
 ``pi - h < 1e-12`` in its formula) have no usable derivative there: their J is taken at the

@@ -31,9 +31,8 @@ DEFAULT_CHUNK_ELEMENTS = 65_536
 fastest there); memory is ~60 × 8 bytes per pair, ~0.9 KB per pair while a Jacobian is taken."""
 
 CUDA_CHUNK_ELEMENTS = 8_388_608
-"""Budget of (points × faces) pairs per chunk on CUDA, where larger launches amortise overhead.
-Measured on an H100 (exact Jacobians of 200k points, 80 faces): 1M pairs 439 ms / 1.0 GB peak,
-8M pairs 251 ms / 7.3 GB, 16M pairs 234 ms / 13.8 GB."""
+"""Budget of (points × faces) pairs per chunk on CUDA, where larger launches amortise overhead
+(the peak memory grows with it, about 0.9 KB a pair while a Jacobian is taken)."""
 
 
 def _norm3(x: Tensor, y: Tensor, z: Tensor) -> Tensor:

@@ -1,4 +1,4 @@
-"""Rotation of real spherical-harmonic colour coefficients, degrees 1-3 (DESIGN.md §7).
+"""Rotation of real spherical-harmonic colour coefficients, degrees 1-3 (docs/design.md).
 
 Conventions:
     gsplat's real SH basis and ordering (``gsplat.cuda._torch_impl._eval_sh_bases_fast``, Sloan
@@ -25,8 +25,7 @@ from torch import Tensor
 NUM_DIRECTIONS = 12
 """Sample directions of the float64 reference path (Fibonacci sphere; cond(Y_l(E)) = 1.03, 1.32
 and 3.2 for bands 1-3, so rounding stays at ~1e-15 relative). 32 directions (cond 1.14) give the
-same coefficients to 2e-15 and take three times as long on a CPU (200k Gaussians: 1.5 s against
-0.45 s on 2 cores)."""
+same coefficients to 2e-15 at a higher cost."""
 
 NUM_DIRECTIONS_FAST = 12
 """Sample directions of the fast path (Fibonacci sphere; cond(Y_3(E)) = 3.2, float32-safe)."""
