@@ -4,9 +4,8 @@ whatever path the interpreter running the tests was given (where its packages ma
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import REPO
 
 
 def repo_env(**extra: str) -> dict[str, str]:

@@ -10,6 +10,9 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+"""The repository root (tests import it: `from conftest import REPO`)."""
+SHARED = REPO.parent / "shared"
+"""The shared folder beside the repository (data, hooks); it may be absent."""
 ALEXNET = Path("hub") / "checkpoints" / "alexnet-owt-7be5be79.pth"
 
 
@@ -57,7 +60,7 @@ def alexnet_stub(torch_home: Path) -> Path:
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The shared data folder (`../shared/data` next to the repo); skips when it is absent."""
-    path = REPO.parent / "shared" / "data"
+    path = SHARED / "data"
     if not path.is_dir():
         pytest.skip(f"shared data folder {path} is not available")
     return path

@@ -29,7 +29,6 @@ from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
 from cagegs_ns.types import Cage
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
@@ -103,12 +102,9 @@ def test_icosphere_42_keeps_its_exact_vertex_and_face_order():
     assert digest(projected.faces) == faces and digest(flat.faces) == faces
 
 
-@pytest.mark.skipif(
-    not (SHARED / "cages" / "neuralcage_sphere_V42_F80.off").is_file(), reason="shared data not available"
-)
-def test_flat_icosphere_is_neuralcage_template():
+def test_flat_icosphere_is_neuralcage_template(shared_data):
     trimesh = pytest.importorskip("trimesh")
-    ref = trimesh.load(SHARED / "cages" / "neuralcage_sphere_V42_F80.off", process=False)
+    ref = trimesh.load(shared_data / "cages" / "neuralcage_sphere_V42_F80.off", process=False)
     rv = torch.tensor(np.asarray(ref.vertices), dtype=torch.float64)
     ours = icosphere(42, project=False)
     d = torch.cdist(ours.verts, rv)
@@ -472,21 +468,18 @@ DEV_SUBSET = (2, 6, 9)
 the real 3DGS donut (z-up source, yaw 180). All ten run in benchmarks/bench_pairs.py."""
 
 
-def _pairs() -> list[dict]:
-    path = SHARED / "pairs.json"
-    return json.loads(path.read_text())["pairs"] if path.is_file() else []
+def _pairs(shared: Path) -> list[dict]:
+    return json.loads((shared / "pairs.json").read_text())["pairs"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("index", DEV_SUBSET)
-def test_dev_pair_beats_the_identity_baseline(index):
-    if not (SHARED / "pairs.json").is_file():
-        pytest.skip("shared data not available")
+def test_dev_pair_beats_the_identity_baseline(shared_data, index):
     from cagegs_ns.eval.pairs import learn_protocol_pair
 
-    pair = _pairs()[index]
+    pair = _pairs(shared_data)[index]
     # pairs.json protocol: its own samples (seed 0 / 1), frames, diagonal normalisation.
-    row, r = learn_protocol_pair(pair, SHARED, CageLearnConfig(), torch.device("cpu"))
+    row, r = learn_protocol_pair(pair, shared_data, CageLearnConfig(), torch.device("cpu"))
     before, after = row["cd_before"], row["cd_after"]
     print(
         f"pair {index} ({pair['category']}): baseline {pair['cd_identity_baseline']:.5f} ours before {before:.5f} "
@@ -504,13 +497,13 @@ inside the source cage (det J down to -0.5)."""
 
 
 @pytest.mark.slow
-def test_dev_pair_that_used_to_fold_learns_a_fold_free_cage():
-    if not (SHARED / "pairs.json").is_file():
-        pytest.skip("shared data not available")
+def test_dev_pair_that_used_to_fold_learns_a_fold_free_cage(shared_data):
     from cagegs_ns.eval.pairs import learn_protocol_pair
 
     cfg = CageLearnConfig()
-    row, learned = learn_protocol_pair(_pairs()[FOLDING_PAIR], SHARED, cfg, torch.device("cpu"))
+    row, learned = learn_protocol_pair(
+        _pairs(shared_data)[FOLDING_PAIR], shared_data, cfg, torch.device("cpu")
+    )
     print({k: v for k, v in row.items() if "fold" in k or "det" in k}, learned.unfold)
     assert row["folds"] == 0 and row["min_det_j"] > cfg.min_det / 2  # every Gaussian clear of a fold
     assert learned.unfold["folded_after"] == 0

@@ -22,9 +22,6 @@ from cagegs_ns.cli.deform import DeformCommand
 from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
 from cagegs_ns.io.mesh import write_obj
 
-REPO = Path(__file__).resolve().parents[1]
-
-
 # ---------------------------------------------------------------------------------------------
 # float64 references written here
 # ---------------------------------------------------------------------------------------------

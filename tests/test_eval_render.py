@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 
 from cagegs_ns.eval.cameras import (
     CameraSet,
@@ -29,8 +30,6 @@ from cagegs_ns.eval.cameras import (
     write_transforms,
 )
 from cagegs_ns.eval.mesh_render import MeshPart, TexturedMesh, max_edge_length, refine_mesh
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _cams(n: int = 5, size: int = 48) -> CameraSet:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 
 from cagegs_ns.example import (
     PART_CLUTTER,
@@ -27,7 +28,6 @@ from cagegs_ns.example import (
 )
 from cagegs_ns.types import GAUSS_PARAM_NAMES
 
-REPO = Path(__file__).resolve().parents[1]
 NOISE = (
     "No Nerfstudio checkpoint to load",
     "load_3D_points",

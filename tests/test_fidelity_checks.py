@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 
 from cagegs_ns.eval.metrics import psnr, ssim
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _fidelity():

@@ -70,19 +70,6 @@ def _known_map(verts: torch.Tensor) -> torch.Tensor:
     return known_cage_map(verts, axis=1, bend_axis=0, stretch=1.25, bend=0.15, taper=-0.15, bend_offset=1.0)
 
 
-def test_importing_image_and_proxy_modules_stays_light():
-    """The image/proxy layers import neither nerfstudio nor gsplat nor matplotlib at import time."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys, cagegs_ns.image, cagegs_ns.proxy, cagegs_ns.image.report; "
-        "print(sorted(m for m in ('nerfstudio', 'gsplat', 'matplotlib') if m in sys.modules))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
-
-
 # --------------------------------------------------------------------------------------------------
 # masks
 # --------------------------------------------------------------------------------------------------

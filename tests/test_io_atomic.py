@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import REPO
 
 from cagegs_ns.io.atomic import (
     atomic_directory,
@@ -17,8 +18,6 @@ from cagegs_ns.io.atomic import (
     atomic_write_text,
     current_umask,
 )
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _mode(path: Path) -> int:

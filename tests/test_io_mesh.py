@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 
 from cagegs_ns.io.mesh import (
     cage_is_closed_manifold,
@@ -76,8 +75,7 @@ def test_plain_obj_cages_read_as_trimesh_keeps_them_without_importing_it(tmp_pat
         "import sys; from cagegs_ns.io.mesh import read_cage; "
         f"read_cage({str(tmp_path / 'ours.obj')!r}); print('trimesh' in sys.modules)"
     )
-    repo = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
 

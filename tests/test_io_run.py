@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import REPO
 
 from cagegs_ns.io.atomic import atomic_directory, atomic_write_text
 from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
@@ -22,8 +23,6 @@ from cagegs_ns.io.ply import read_gaussian_ply
 from cagegs_ns.types import GAUSS_PARAM_NAMES, Splats
 
 pytest.importorskip("nerfstudio")
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _tree_hashes(folder: Path) -> dict[str, str]:
@@ -276,16 +275,6 @@ def test_config_io_errors(tmp_path, example_run):
     out = make_output_config(cfg, tmp_path, "e", "splatfacto", "t")
     assert out.get_base_dir() == tmp_path.absolute() / "e" / "splatfacto" / "t"
     assert cfg.experiment_name == "example"  # source untouched
-
-
-def test_core_modules_do_not_import_nerfstudio():
-    code = (
-        "import cagegs_ns, cagegs_ns.io.ply, cagegs_ns.io.checkpoint, cagegs_ns.io.mesh, cagegs_ns.io.atomic, "
-        "cagegs_ns.ns.run_writer, cagegs_ns.ns.config_io, cagegs_ns.example, sys; "
-        "bad = sorted(m for m in sys.modules if m.startswith('nerfstudio')); assert not bad, bad"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
 
 
 def test_written_config_is_nerfstudios_own_edit(written, source):

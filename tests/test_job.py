@@ -4,7 +4,6 @@ presets, and the short --help."""
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -13,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO, SHARED
 
 import cagegs_ns
 from cagegs_ns.errors import CageGSError
@@ -36,8 +36,6 @@ from cagegs_ns.job import (
 )
 from cagegs_ns.ops.deform import DeformSettings, deform_splats
 from cagegs_ns.types import CAGE_BUFFERS, Cage, Splats
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _splats(n: int = 600, seed: int = 0) -> Splats:
@@ -290,19 +288,8 @@ def test_help_is_short_and_grouped():
         assert note not in full.stdout
 
 
-def test_public_api_imports_without_nerfstudio():
-    code = (
-        "import cagegs_ns, cagegs_ns.job, cagegs_ns.presets, cagegs_ns.ns.run_writer, sys; "
-        "from cagegs_ns import Job, Source, Target, run, Outcome, DeformSettings, CageLearnConfig; "
-        "bad = sorted(m for m in sys.modules if m.startswith('nerfstudio')); assert not bad, bad"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert math.isfinite(float(cagegs_ns.__version__.split(".")[0]))
-
-
 def test_import_layers_hold():
-    checker = REPO.parent / "shared" / "hooks" / "check_imports.py"
+    checker = SHARED / "hooks" / "check_imports.py"
     if not checker.is_file():
         pytest.skip("the import checker is not available")
     proc = subprocess.run(

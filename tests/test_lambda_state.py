@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 import torch
 
@@ -28,14 +25,6 @@ def _case(n: int = 6, seed: int = 0):
     )
     jac = torch.eye(3, dtype=torch.float64) + 0.3 * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
     return splats, splats.means + torch.randn(n, 3, generator=g, dtype=torch.float64), jac
-
-
-def test_lambda_state_module_loads_no_nerfstudio():
-    code = (
-        "import sys, cagegs_ns.cage.lambda_state, cagegs_ns.cage.edit; "
-        "assert 'nerfstudio' not in sys.modules and 'cagegs_ns.ns' not in sys.modules"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_check_lambda_names_what_it_checks():

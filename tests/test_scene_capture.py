@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 from scene_fixture import make_scene
 
 from cagegs_ns.select import OrientedBox
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu" / "scene_capture.py"
+SCRIPT = REPO / "benchmarks" / "gpu" / "scene_capture.py"
 
 
 def _script():

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from _subprocess import repo_env
+from conftest import REPO
 from torch import Tensor
 
 from cagegs_ns import targets
@@ -34,8 +35,6 @@ from cagegs_ns.targets import (
 from cagegs_ns.types import Splats
 
 trimesh = pytest.importorskip("trimesh")
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def _box_mesh(extents=(2.0, 1.0, 0.5), center=(0.0, 0.0, 0.0)):
@@ -246,11 +245,11 @@ def test_normals_follow_a_non_uniform_transform():
     assert np.linalg.norm(tangent) > 0
 
 
-def _protocol_identity_chamfer(pair: dict) -> tuple[TargetShape, float]:
+def _protocol_identity_chamfer(shared: Path, pair: dict) -> tuple[TargetShape, float]:
     """The source's protocol samples (seed 0) and their Chamfer distance to the target's (seed 1)."""
-    src = load_target(SHARED / pair["source"], num_samples=20000, seed=0, up=pair["source_up"])
+    src = load_target(shared / pair["source"], num_samples=20000, seed=0, up=pair["source_up"])
     tgt = load_target(
-        SHARED / pair["target"],
+        shared / pair["target"],
         num_samples=20000,
         seed=1,
         up=pair["target_up"],
@@ -262,22 +261,18 @@ def _protocol_identity_chamfer(pair: dict) -> tuple[TargetShape, float]:
     return src, float(cd)
 
 
-@pytest.mark.skipif(not (SHARED / "pairs.json").is_file(), reason="shared data not available")
-def test_mesh_targets_reproduce_the_protocol_baseline():
+def test_mesh_targets_reproduce_the_protocol_baseline(shared_data):
     """pairs.json's identity baseline for a pair with a z-up target and a yaw, from load_target."""
-    pairs = json.loads((SHARED / "pairs.json").read_text())["pairs"]
+    pairs = json.loads((shared_data / "pairs.json").read_text())["pairs"]
     pair = next(p for p in pairs if p["target_up"] == "z")
-    _, cd = _protocol_identity_chamfer(pair)
+    _, cd = _protocol_identity_chamfer(shared_data, pair)
     assert round(cd, 5) == pair["cd_identity_baseline"]
 
 
-@pytest.mark.skipif(
-    not (SHARED / "gaussians" / "donut_mipsplatting_sh0.ply").is_file(), reason="shared data not available"
-)
-def test_gaussian_source_reproduces_the_protocol_baseline():
-    pairs = json.loads((SHARED / "pairs.json").read_text())["pairs"]
+def test_gaussian_source_reproduces_the_protocol_baseline(shared_data):
+    pairs = json.loads((shared_data / "pairs.json").read_text())["pairs"]
     pair = next(p for p in pairs if p["source"].endswith(".ply"))
-    src, cd = _protocol_identity_chamfer(pair)
+    src, cd = _protocol_identity_chamfer(shared_data, pair)
     assert src.kind == "gaussians"
     assert round(cd, 5) == pair["cd_identity_baseline"]
 
@@ -346,8 +341,7 @@ def test_plain_obj_targets_sample_as_trimesh_does_without_importing_it(tmp_path)
         f"load_target({str(variants['uv_normals_groups'])!r}, num_samples=1000); "
         "print(sorted(m for m in sys.modules if m.split('.')[0] == 'trimesh'))"
     )
-    repo = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
 
 
@@ -373,9 +367,8 @@ def test_obj_files_only_trimesh_reads_the_same_way_go_to_trimesh(tmp_path):
         assert np.array_equal(got.normals.numpy(), want_normals), name
 
 
-@pytest.mark.skipif(not (SHARED / "meshes").is_dir(), reason="shared data not available")
-def test_real_obj_meshes_sample_bitwise_as_trimesh():
-    paths = sorted((SHARED / "meshes").glob("*/*.obj"))
+def test_real_obj_meshes_sample_bitwise_as_trimesh(shared_data):
+    paths = sorted((shared_data / "meshes").glob("*/*.obj"))
     fast = [p for p in paths if read_triangle_obj(p) is not None]
     assert len(fast) >= len(paths) // 2
     for path in fast:
@@ -564,16 +557,13 @@ def test_rotation_about_up_turns_about_that_axis_only():
 
 
 @pytest.mark.parametrize("index", [0, 5, 7, 8])
-def test_yaw_search_on_real_pairs_finds_the_listed_yaw(index):
+def test_yaw_search_on_real_pairs_finds_the_listed_yaw(shared_data, index):
     """Chair, car (270), mug (90, z-up source) and cow (270) of pairs.json: the search, blind, lands
     on the listed turn. (Near-symmetric shapes, the square tables and the airplane, have no clear
     winner: there the search keeps the turn of lowest Chamfer, which need not be the listed one.)"""
-    path = SHARED / "pairs.json"
-    if not path.is_file():
-        pytest.skip("../shared/data is not here")
-    pair = json.loads(path.read_text())["pairs"][index]
-    src = load_target(SHARED / pair["source"], num_samples=8000, seed=0, up=pair["source_up"]).points
-    tgt = load_target(SHARED / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
+    pair = json.loads((shared_data / "pairs.json").read_text())["pairs"][index]
+    src = load_target(shared_data / pair["source"], num_samples=8000, seed=0, up=pair["source_up"]).points
+    tgt = load_target(shared_data / pair["target"], num_samples=8000, seed=1, up=pair["target_up"]).points
     yaw, scores = search_yaw(src, tgt)
     assert yaw == float(pair["target_yaw_deg"]), scores
 

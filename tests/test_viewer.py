@@ -170,13 +170,6 @@ def test_method_is_discovered():
     assert type(config.pipeline.datamanager) is type(method_configs["splatfacto"].pipeline.datamanager)
 
 
-def test_package_import_does_not_import_nerfstudio():
-    code = (
-        "import sys, cagegs_ns; assert 'nerfstudio' not in sys.modules and 'cagegs_ns.ns' not in sys.modules"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
-
-
 @pytest.mark.slow
 def test_method_module_imported_first_registers_itself():
     """Importing cagegs_ns.ns.method before nerfstudio's method_configs (the entry point re-enters it)."""
