@@ -608,7 +608,7 @@ def test_training_steps_are_cuda_graph_safe(monkeypatch):
 
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    import cagegs_ns.cage.learn as learn_mod
+    import cagegs_ns.cage.steps as steps_mod
     import cagegs_ns.ops.chamfer as chamfer_mod
 
     class Recorder(TorchDispatchMode):
@@ -629,25 +629,25 @@ def test_training_steps_are_cuda_graph_safe(monkeypatch):
                     self.bad.append(f"{name} at {' <- '.join(here[-3:])}")
             return func(*args, **(kwargs or {}))
 
-    # the optimiser's CPU path: torch.optim's, or learn's own copy of it for CPU parameters
-    cpu_adam_lines, cpu_adam_start = inspect.getsourcelines(learn_mod._CpuAdam.step)
+    # the optimiser's CPU path: torch.optim's, or the steps module's own copy of it for CPU parameters
+    cpu_adam_lines, cpu_adam_start = inspect.getsourcelines(steps_mod.CpuAdam.step)
     cpu_adam = range(cpu_adam_start, cpu_adam_start + len(cpu_adam_lines))
 
     def _in_optimizer(frame) -> bool:
         if "torch/optim" in frame.filename:
             return True
-        return frame.filename == learn_mod.__file__ and frame.lineno in cpu_adam
+        return frame.filename == steps_mod.__file__ and frame.lineno in cpu_adam
 
     rec = Recorder()
     calls = {"network": 0, "refine": 0}
-    original = learn_mod._Stepper.__call__
+    original = steps_mod.Stepper.__call__
 
     def recorded(self, values):
         calls[self.name] += 1
         with rec:
             return original(self, values)
 
-    monkeypatch.setattr(learn_mod._Stepper, "__call__", recorded)
+    monkeypatch.setattr(steps_mod.Stepper, "__call__", recorded)
     monkeypatch.setattr(L, "_sync_free", lambda t: True)
     monkeypatch.setattr(chamfer_mod, "KD_TREE_MIN_PAIRS", float("inf"))  # the k-d tree is CPU only
     cfg = CageLearnConfig(

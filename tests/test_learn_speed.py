@@ -10,7 +10,7 @@ import pytest
 import torch
 from _subprocess import repo_env
 
-from cagegs_ns.cage import learn
+from cagegs_ns.cage import steps
 
 
 def _params(seed: int) -> list[torch.nn.Parameter]:
@@ -24,9 +24,7 @@ def _params(seed: int) -> list[torch.nn.Parameter]:
 
 def test_cpu_adam_matches_torch_adam_bit_for_bit():
     ours_p, ref_p = _params(0), _params(0)
-    ours = learn._CpuAdam(
-        [{"params": ours_p[:2], "lr": 1e-3, "name": "a"}, {"params": ours_p[2:], "lr": 0.0}]
-    )
+    ours = steps.CpuAdam([{"params": ours_p[:2], "lr": 1e-3, "name": "a"}, {"params": ours_p[2:], "lr": 0.0}])
     ref = torch.optim.Adam([{"params": ref_p[:2], "lr": 1e-3, "name": "a"}, {"params": ref_p[2:], "lr": 0.0}])
     gen = torch.Generator().manual_seed(1)
     for step in range(25):
@@ -79,7 +77,7 @@ def _graph_adam_run(device: str, monkeypatch=None):
         [torch.nn.Parameter(p.detach().to(device)) for p in _params(0)],
     )
     groups = lambda ps: [{"params": ps[:2], "lr": 1e-3, "name": "a"}, {"params": ps[2:], "lr": 0.0}]  # noqa: E731
-    ours = learn._GraphAdam(groups(ours_p), torch.device(device))
+    ours = steps.GraphAdam(groups(ours_p), torch.device(device))
     ref = torch.optim.Adam(groups(ref_p), capturable=True, foreach=True)
     for g in ref.param_groups:
         g["lr"] = torch.tensor(float(g["lr"]), device=device)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import torch
@@ -18,12 +17,12 @@ from torch import Tensor
 
 from cagegs_ns.cage import losses as L
 from cagegs_ns.cage.network import CageNetwork
+from cagegs_ns.cage.steps import Lap, LossLog, Stepper, adapt, make_adam, progress_bar, set_lr
 from cagegs_ns.cage.template import fit_template, resolve_template, subdivision
 from cagegs_ns.cage.unfold import FoldCheck, box_points, fold_barrier, fold_check, merge_checks, unfold
 from cagegs_ns.ops.chamfer import chamfer_distance, normalise_points
 from cagegs_ns.ops.mvc import mean_value_coordinates, mean_value_coordinates_chunked
 from cagegs_ns.ops.native import fused_kernels, fused_kernels_on
-from cagegs_ns.threads import adapt_threads
 from cagegs_ns.types import Cage
 
 
@@ -202,183 +201,6 @@ def _lr_decay(cfg: CageLearnConfig, frac: float) -> float:
     return cfg.lr_decay ** sum(frac >= f for f in cfg.lr_decay_at)
 
 
-LOG_EVERY = 10
-"""Steps between reads of the loss values (each read waits for the GPU; the history keeps every step)."""
-
-
-class _LossLog:
-    """Per-step loss terms kept as tensors and turned into floats every ``LOG_EVERY`` steps, so a
-    CUDA loop is not synchronised at every step; also drives the progress bar."""
-
-    def __init__(self, history: list[dict[str, float]], bar, task, extra: dict[str, float] | None = None):
-        self.history, self.bar, self.task, self.extra = history, bar, task, extra or {}
-        self.pending: list[tuple[list[str], Tensor]] = []
-
-    def add(self, names: list[str], values: Tensor) -> None:
-        """One step: the loss terms ``names`` and a 1-D tensor of their values with the total last."""
-        self.pending.append((names, values))
-        if len(self.pending) >= LOG_EVERY:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self.pending:
-            return
-        flat = torch.cat([values for _, values in self.pending]).tolist()
-        i = 0
-        for names, values in self.pending:
-            record = dict(zip([*names, "total"], flat[i : i + values.numel()], strict=True))
-            i += values.numel()
-            record.update(self.extra)
-            self.history.append(record)
-        self.pending = []
-        last = {k: v for k, v in self.history[-1].items() if k != "stage"}
-        self.bar.update(
-            self.task, completed=len(self.history), terms=" ".join(f"{k} {v:.3g}" for k, v in last.items())
-        )
-
-
-ADAPT_EVERY = 20
-"""CPU steps between revisions of a thread count chosen from the load (:func:`cagegs_ns.threads.adapt_threads`)."""
-
-
-def _adapt(device: torch.device, step: int) -> None:
-    if device.type == "cpu" and step % ADAPT_EVERY == 0:
-        adapt_threads()
-
-
-GRAPH_WARMUP = 3
-"""Eager steps of a stage (on a side stream) before its step is captured as a CUDA graph."""
-
-
-def _sync(cuda: bool) -> None:
-    if cuda:
-        torch.cuda.synchronize()
-
-
-class _Lap:
-    """Seconds between successive ``lap`` calls, CUDA-synchronised on a GPU (set-up phases only)."""
-
-    def __init__(self, device: torch.device, seconds: dict[str, float]) -> None:
-        self.cuda, self.seconds = device.type == "cuda", seconds
-        _sync(self.cuda)
-        self.t = time.perf_counter()
-
-    def lap(self, name: str) -> None:
-        _sync(self.cuda)
-        now = time.perf_counter()
-        self.seconds[name] = self.seconds.get(name, 0.0) + now - self.t
-        self.t = now
-
-
-class _Stepper:
-    """Runs one stage's training step, eagerly or as a replayed CUDA graph.
-
-    ``step_fn(inputs)`` does forward, backward and optimiser step on the static ``inputs`` (device
-    tensors that the caller's values are copied into) and returns a 1-D tensor of loss values.
-    On CUDA with ``use_graph``, the first ``GRAPH_WARMUP`` calls run eagerly on a side stream (as
-    capture needs: optimiser state and lazy library handles exist before it), the next one
-    captures the step and replays it, and every later call only copies its values in and replays.
-    """
-
-    def __init__(self, step_fn, inputs: dict[str, Tensor], zero_grad, use_graph: bool, name: str) -> None:
-        self.step_fn, self.inputs, self.zero_grad, self.name = step_fn, inputs, zero_grad, name
-        self.use_graph = use_graph
-        self.graph = None
-        self.out: Tensor | None = None
-        self.calls = 0
-        self.failed: str | None = None
-        self.replayed = False
-        self.seconds: dict[str, float] = {}
-        """Wall seconds of the first call (``first_step``) and of the capturing one (``capture``)."""
-
-    def release(self) -> None:
-        """Frees the captured graph and its memory (the stage is over)."""
-        self.graph, self.out = None, None
-
-    def __call__(self, values: dict[str, Tensor | float]) -> Tensor:
-        timed = self.calls == 0 or (self.use_graph and self.calls == GRAPH_WARMUP and self.graph is None)
-        if not timed:
-            return self._call(values)
-        label = "first_step" if self.calls == 0 else "capture"
-        _sync(self.use_graph)
-        t0 = time.perf_counter()
-        out = self._call(values)
-        _sync(self.use_graph)
-        self.seconds[label] = time.perf_counter() - t0
-        return out
-
-    def _call(self, values: dict[str, Tensor | float]) -> Tensor:
-        for key, value in values.items():
-            if isinstance(value, Tensor):
-                self.inputs[key].copy_(value)
-            else:
-                self.inputs[key].fill_(value)
-        self.calls += 1
-        if self.graph is not None:
-            self.graph.replay()
-            return self.out.clone()
-        if not self.use_graph:
-            self.zero_grad()
-            return self.step_fn(self.inputs)
-        if self.calls <= GRAPH_WARMUP:
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):
-                self.zero_grad()
-                out = self.step_fn(self.inputs)
-            torch.cuda.current_stream().wait_stream(side)
-            return out
-        try:
-            graph = torch.cuda.CUDAGraph()
-            self.zero_grad()
-            with torch.cuda.graph(graph):
-                self.out = self.step_fn(self.inputs)
-        except Exception as exc:  # capture refused: run this and every later step eagerly
-            self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
-            warnings.warn(
-                f"cage learning ({self.name}): CUDA graph capture failed, running eager steps ({self.failed})",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            self.use_graph, self.out = False, None
-            torch.cuda.synchronize()
-            self.zero_grad()
-            return self.step_fn(self.inputs)
-        self.graph, self.replayed = graph, True
-        graph.replay()
-        return self.out.clone()
-
-
-class _SilentBar:
-    """Stand-in for a rich progress bar when ``progress=False`` (rich is not imported)."""
-
-    def __enter__(self) -> _SilentBar:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        return None
-
-    def add_task(self, *args, **kwargs) -> int:
-        return 0
-
-    def update(self, *args, **kwargs) -> None:
-        return None
-
-
-def _progress_bar(enabled: bool):
-    if not enabled:
-        return _SilentBar()
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn("[bold]cage[/bold]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[terms]}"),
-    )
-
-
 def _loss_terms(
     cfg: CageLearnConfig,
     xs: Tensor,
@@ -485,11 +307,11 @@ def _refine_deformed_cage(
     cage_dst: Tensor,
     faces: Tensor,
     gen: torch.Generator,
-    log: _LossLog,
+    log: LossLog,
     use_graph: bool = False,
     phases: dict[str, float] | None = None,
     check: FoldCheck | None = None,
-) -> tuple[Tensor, _Stepper | None]:
+) -> tuple[Tensor, Stepper | None]:
     """Second stage: Adam on the deformed cage's vertices, C_s fixed (normalised frame), with the
     fold barrier on ``check`` (``cfg.fold_weight``).
 
@@ -498,13 +320,13 @@ def _refine_deformed_cage(
     device = pool.device
     phi_pool, _ = mean_value_coordinates_chunked(pool, cage_src, faces, chunk_elements=1 << 19)
     verts = torch.nn.Parameter(cage_dst.clone())
-    optim = _adam([{"params": [verts], "lr": cfg.refine_lr}], use_graph, device)
+    optim = make_adam([{"params": [verts], "lr": cfg.refine_lr}], use_graph, device)
     batches_s, batches_t = _draw_batches(
         cfg.refine_steps, pool.shape[0], tgt.shape[0], cfg.batch_size, gen, device
     )
     if cfg.refine_steps <= 0:
         return verts.detach(), None
-    laps = _Lap(device, phases if phases is not None else {})
+    laps = Lap(device, phases if phases is not None else {})
     patches = _stage_patches(cfg, pool, batches_s, use_graph)
     laps.lap("refine.patches")
     barrier = check is not None and check.num > 0 and cfg.fold_weight > 0
@@ -545,11 +367,11 @@ def _refine_deformed_cage(
         optim.step()
         return torch.cat([values, total[None]]).detach()
 
-    stepper = _Stepper(step_fn, inputs, lambda: optim.zero_grad(set_to_none=True), use_graph, "refine")
+    stepper = Stepper(step_fn, inputs, lambda: optim.zero_grad(set_to_none=True), use_graph, "refine")
     for step in range(cfg.refine_steps):
-        _adapt(device, step)
+        adapt(device, step)
         for g in optim.param_groups:  # the first stage's schedule
-            _set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
+            set_lr(g, cfg.refine_lr * _lr_decay(cfg, step / max(1, cfg.refine_steps)))
         values = {"bi": batches_s[step], "ti": batches_t[step], **_patch_values(patches, step)}
         if barrier:
             values["ci"] = batches_c[step]
@@ -557,137 +379,6 @@ def _refine_deformed_cage(
     log.flush()
     stepper.release()
     return verts.detach(), stepper
-
-
-class _CpuAdam:
-    """``torch.optim.Adam`` with its default settings on CPU parameters: the same single-tensor
-    update, op for op (so the same bits), without ``torch.optim``, whose optimizers import
-    ``torch._dynamo`` when they are built and at every step (seconds on a cold start)."""
-
-    def __init__(self, groups: list[dict], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
-        self.param_groups = [{**g, "params": list(g["params"])} for g in groups]
-        self.betas, self.eps = betas, eps
-        self.state: dict[Tensor, dict[str, Tensor]] = {}
-
-    def _with_grads(self):
-        """(learning rate, parameter) of every parameter that has a gradient, group by group."""
-        for group in self.param_groups:
-            for p in group["params"]:
-                if p.grad is not None:
-                    yield group["lr"], p
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        for group in self.param_groups:
-            for p in group["params"]:
-                if set_to_none:
-                    p.grad = None
-                elif p.grad is not None:
-                    p.grad.detach_().zero_()
-
-    @torch.no_grad()
-    def step(self) -> None:
-        beta1, beta2 = self.betas
-        for lr, p in self._with_grads():
-            state = self.state.get(p)
-            if state is None:
-                state = self.state[p] = _adam_state(p, torch.device("cpu"))
-            grad, exp_avg, exp_avg_sq = p.grad, state["exp_avg"], state["exp_avg_sq"]
-            state["step"] += 1
-            exp_avg.lerp_(grad, 1 - beta1)
-            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-            step = state["step"].item()
-            bias_correction1 = 1 - beta1**step
-            bias_correction2 = 1 - beta2**step
-            step_size = lr / bias_correction1
-            bias_correction2_sqrt = bias_correction2**0.5
-            denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
-            p.addcdiv_(exp_avg, denom, value=-step_size)
-
-
-class _GraphAdam(_CpuAdam):
-    """``torch.optim.Adam(capturable=True)`` for a CUDA-graphed step, as torch runs it on CUDA: its
-    multi-tensor (``foreach``) capturable update, op for op (step counter, learning rate and bias
-    corrections stay on the device, nothing is read back), state allocated when the optimiser is
-    built, without ``torch.optim`` and so without the ``torch._dynamo`` import it costs (seconds on
-    a cold start). Each group's ``lr`` is a device tensor, set in place by the schedule.
-
-    The multi-tensor order matters: it adds ``eps`` before dividing by the step size, so a group
-    whose learning rate is 0 (the encoder and source cage while the warm-up freezes them) leaves
-    its parameters as they are. The single-tensor capturable update divides ``sqrt(v)`` by the step
-    size first, which is 0 / 0 = NaN wherever a gradient has been exactly 0 (a dead ReLU's weights)."""
-
-    def __init__(self, groups: list[dict], device: torch.device, **kwargs) -> None:
-        super().__init__(groups, **kwargs)
-        for group in self.param_groups:
-            group["lr"] = torch.tensor(float(group["lr"]), device=device)
-            for p in group["params"]:
-                self.state[p] = _adam_state(p, device)
-
-    @torch.no_grad()
-    def step(self) -> None:
-        """One update of every parameter with a gradient, all groups in one multi-tensor pass (each
-        parameter's learning rate its group's device tensor): per element the same operations as
-        torch's per-group passes, in a quarter of the launches for the network's four groups."""
-        beta1, beta2 = self.betas
-        with_grads = list(self._with_grads())
-        if not with_grads:
-            return
-        lrs = [lr for lr, _ in with_grads]
-        params = [p for _, p in with_grads]
-        states = [self.state[p] for p in params]
-        grads = [p.grad for p in params]
-        exp_avgs = [s["exp_avg"] for s in states]
-        exp_avg_sqs = [s["exp_avg_sq"] for s in states]
-        steps = [s["step"] for s in states]
-        torch._foreach_add_(steps, 1)
-        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-        torch._foreach_mul_(exp_avg_sqs, beta2)
-        torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
-        bias_correction1 = torch._foreach_pow(beta1, steps)
-        bias_correction2 = torch._foreach_pow(beta2, steps)
-        torch._foreach_sub_(bias_correction1, 1)
-        torch._foreach_sub_(bias_correction2, 1)
-        torch._foreach_neg_(bias_correction2)
-        torch._foreach_div_(bias_correction1, lrs)
-        torch._foreach_reciprocal_(bias_correction1)  # -lr / (1 - beta1^t)
-        torch._foreach_sqrt_(bias_correction2)
-        denom = torch._foreach_sqrt(exp_avg_sqs)
-        torch._foreach_div_(denom, bias_correction2)
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_div_(denom, bias_correction1)
-        torch._foreach_addcdiv_(params, exp_avgs, denom)
-
-
-def _adam_state(p: Tensor, device: torch.device) -> dict[str, Tensor]:
-    """Adam's state of one parameter: the step counter (on ``device``) and both moments."""
-    return {
-        "step": torch.zeros((), dtype=_scalar_dtype(), device=device),
-        "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
-        "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
-    }
-
-
-def _scalar_dtype() -> torch.dtype:
-    """The dtype of Adam's step counter (``torch.optim.optimizer._get_scalar_dtype``)."""
-    return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
-
-
-def _adam(groups: list[dict], use_graph: bool, device: torch.device):
-    """Adam: on the CPU :class:`_CpuAdam`; for a CUDA-graphed step :class:`_GraphAdam` (capturable,
-    each group's learning rate a device tensor, so that the schedule reaches the replayed step);
-    eagerly on another device ``torch.optim.Adam``."""
-    if use_graph:
-        return _GraphAdam(groups, device)
-    if device.type == "cpu":
-        return _CpuAdam(groups)
-    return torch.optim.Adam(groups)
-
-
-def _set_lr(group: dict, value: float) -> None:
-    if isinstance(group["lr"], Tensor):
-        group["lr"].fill_(value)
-    else:
-        group["lr"] = value
 
 
 def learn_cages(
@@ -747,7 +438,7 @@ def learn_cages(
     src, s_center, s_scale = normalise_points(src_w, "maxabs")
     tgt, t_center, t_scale = normalise_points(tgt_w, "maxabs")
     phases: dict[str, float] = {}
-    laps = _Lap(device, phases)
+    laps = Lap(device, phases)
     laps.t = t0
     laps.lap("setup.inputs")
     fused = _use_fused_kernel(cfg, device)
@@ -777,7 +468,7 @@ def learn_cages(
         ]
         base_lrs = [g["lr"] for g in groups]
         use_graph = bool(cfg.cuda_graph) and device.type == "cuda"
-        optim = _adam(groups, use_graph, device)
+        optim = make_adam(groups, use_graph, device)
         laps.lap("setup.optimizer")
         learn_source = cfg.source_cage_lr_factor > 0
         warmup_steps = int(round(cfg.warmup_fraction * cfg.num_steps)) if learn_source else cfg.num_steps
@@ -841,21 +532,21 @@ def learn_cages(
         def zero_grad() -> None:
             optim.zero_grad(set_to_none=True)
 
-        stages: list[_Stepper] = []  # every stage's stepper, for the report
+        stages: list[Stepper] = []  # every stage's stepper, for the report
         steppers = {
-            frozen: _Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
+            frozen: Stepper(network_step(frozen), inputs, zero_grad, use_graph, "network")
             for frozen in (True, False)
         }
-        with _progress_bar(progress) as bar, L.sync_free_3x3(use_graph):
+        with progress_bar(progress) as bar, L.sync_free_3x3(use_graph):
             task = bar.add_task("cage", total=cfg.num_steps + max(0, cfg.refine_steps), terms="")
-            log = _LossLog(history, bar, task)
+            log = LossLog(history, bar, task)
             for step in range(cfg.num_steps):
-                _adapt(device, step)
+                adapt(device, step)
                 frac = step / max(1, cfg.num_steps)
                 decay = _lr_decay(cfg, frac)
                 frozen = step < warmup_steps
                 for g, lr0 in zip(optim.param_groups, base_lrs, strict=True):
-                    _set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
+                    set_lr(g, lr0 * decay * (0.0 if frozen and g["name"] in ("source", "encoder") else 1.0))
                 if step == warmup_steps and True in steppers:
                     steppers[True].release()  # frees the warm-up graph
                 values = {
@@ -887,7 +578,7 @@ def learn_cages(
             check = _fold_check_set(cfg, pool, extra, cage_src, faces, seed)
             phases["fold_check"] = time.perf_counter() - t_check
             if cfg.refine_steps > 0:
-                refine_log = _LossLog(history, bar, task, extra={"stage": 2.0})
+                refine_log = LossLog(history, bar, task, extra={"stage": 2.0})
                 cage_dst, refine_stepper = _refine_deformed_cage(
                     cfg,
                     pool,
