@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cagegs_ns.eval.cameras import focal_from_fov, framing_distance, look_at
+from cagegs_ns.cameras import focal_from_fov, framing_distance, look_at
 from cagegs_ns.ops.quaternion import rotmat_to_quat
 from cagegs_ns.types import GAUSS_PARAM_NAMES, Splats
 

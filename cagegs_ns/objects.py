@@ -303,8 +303,8 @@ def run_cameras(config: Any) -> tuple[list[Any] | None, str | None]:
     import json
     from pathlib import Path
 
-    from cagegs_ns.eval.cameras import PinholeCamera, read_dataparser_transform
-    from cagegs_ns.image.camera import _resolve_data_path
+    from cagegs_ns.cameras import PinholeCamera, read_dataparser_transform
+    from cagegs_ns.cameras import resolve_data_path as _resolve_data_path
     from cagegs_ns.io.config_peek import peek_config
 
     config = Path(config)

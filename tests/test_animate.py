@@ -142,7 +142,8 @@ def test_video_along_an_orbit_with_the_cpu_preview(runs, tmp_path):
     the renderer; on CUDA the same code renders with gsplat."""
     av = pytest.importorskip("av")
 
-    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, orbit_cameras, run_animation
+    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, run_animation
+    from cagegs_ns.ns.cameras import orbit_path
     from cagegs_ns.ns.config_io import eval_setup_any_run
 
     run_a, _, _, source = runs
@@ -150,7 +151,7 @@ def test_video_along_an_orbit_with_the_cpu_preview(runs, tmp_path):
     model = pipeline.model.eval()
     model.cpu_preview = True  # the viewer's CPU preview as the renderer
     means = source.means.double()
-    cams = orbit_cameras(means.mean(0).float(), 3 * float(means.std(0).norm()), 4, 96, 64)
+    cams = orbit_path(means.mean(0).float(), 3 * float(means.std(0).norm()), 4, 96, 64)
     assert cams.shape[0] == 4
     cmd = AnimateCommand(load_config=run_a, keyframes=["0:0", "1:1"], output_dir=tmp_path, fps=3, ply=False)
     summary = run_animation(cmd, renderer=FrameRenderer(model, cams, 4))
@@ -231,7 +232,8 @@ def test_png_frames_need_no_pyav(runs, tmp_path, monkeypatch):
     import numpy as np
     from PIL import Image
 
-    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, orbit_cameras, run_animation
+    from cagegs_ns.cli.animate import AnimateCommand, FrameRenderer, run_animation
+    from cagegs_ns.ns.cameras import orbit_path
     from cagegs_ns.ns.config_io import eval_setup_any_run
 
     run_a, _, _, source = runs
@@ -239,7 +241,7 @@ def test_png_frames_need_no_pyav(runs, tmp_path, monkeypatch):
     model = pipeline.model.eval()
     model.cpu_preview = True
     means = source.means.double()
-    cams = orbit_cameras(means.mean(0).float(), 3 * float(means.std(0).norm()), 3, 80, 48)
+    cams = orbit_path(means.mean(0).float(), 3 * float(means.std(0).norm()), 3, 80, 48)
     monkeypatch.setitem(sys.modules, "av", None)
     cmd = AnimateCommand(
         load_config=run_a, keyframes=["0:0", "1:1"], output_dir=tmp_path, fps=2, output_format="images"

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from cagegs_ns.eval.cameras import (
+from cagegs_ns.cameras import (
     CameraSet,
     focal_from_fov,
     gl_projection,
@@ -132,7 +132,7 @@ def test_nerfstudio_reads_the_dataset_frame_and_rays_hit_projected_points(tmp_pa
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
     from PIL import Image
 
-    from cagegs_ns.eval.render import nerfstudio_cameras
+    from cagegs_ns.ns.cameras import nerfstudio_cameras
 
     cams = _cams(3, size=32)
     (tmp_path / "images").mkdir()

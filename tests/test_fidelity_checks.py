@@ -173,7 +173,7 @@ def test_markdown_states_the_checks(fid, tmp_path):
 
 
 def test_tiled_rasteriser_equals_the_whole_image_one(fid):
-    from cagegs_ns.eval.cameras import orbit_cameras
+    from cagegs_ns.cameras import orbit_cameras
 
     g = torch.Generator().manual_seed(3)
     n = 1500

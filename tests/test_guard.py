@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from cagegs_ns.eval.cameras import PinholeCamera
+from cagegs_ns.cameras import PinholeCamera
 from cagegs_ns.guard import NEAR, check_result, near_field_entries
 
 

@@ -14,14 +14,14 @@ import torch
 
 from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
-from cagegs_ns.errors import CageGSError
-from cagegs_ns.image.camera import (
+from cagegs_ns.cameras import (
     PinholeCamera,
     camera_from_dict,
+    circle_cameras,
     load_camera_json,
     look_at_camera,
-    orbit_cameras,
 )
+from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import (
     SilhouetteFitConfig,
     SilhouetteTarget,
@@ -422,7 +422,7 @@ def test_silhouette_fit_recovers_a_known_cage_deformation(capsys):
     cage_true = Cage(_known_map(cage.verts), cage.faces)
     d = LinearCageDeformer.from_splats(splats, cage, dtype=torch.float32)
     center = (cage.verts.amax(0) + cage.verts.amin(0)) / 2
-    cams = orbit_cameras(center, 3.0, 3, size=32, fov_deg=45, elevation_deg=20, start_deg=30)
+    cams = circle_cameras(center, 3.0, 3, size=32, fov_deg=45, elevation_deg=20, start_deg=30)
     with torch.no_grad():
         masks = render_silhouettes(d, cage_true.verts, cams, backend="torch")
     targets = [SilhouetteTarget(m, c, c.name) for m, c in zip(masks, cams, strict=True)]
@@ -514,8 +514,8 @@ def test_resolve_image_target_with_camera_json(tmp_path):
 
 def test_run_from_source_camera_of_example_run(example_run, tmp_path):
     """--target image.png --target-camera N on a real run: cameras from nerfstudio's dataparser."""
-    from cagegs_ns.image.camera import cameras_from_run
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+    from cagegs_ns.ns.cameras import cameras_from_run
 
     [(cam, image_file)] = cameras_from_run(example_run, [1])
     meta = json.loads((example_run.parents[4] / "data" / "transforms.json").read_text())
@@ -591,7 +591,7 @@ def test_gsplat_silhouette_fit_recovers_a_known_cage_deformation(capsys):
     cage_true = Cage(_known_map(cage.verts), cage.faces)
     d = LinearCageDeformer.from_splats(splats, cage, dtype=torch.float32, device=dev)
     center = (cage.verts.amax(0) + cage.verts.amin(0)) / 2
-    cams = orbit_cameras(center, 3.0, 3, size=128, fov_deg=45, elevation_deg=20, start_deg=30)
+    cams = circle_cameras(center, 3.0, 3, size=128, fov_deg=45, elevation_deg=20, start_deg=30)
     with torch.no_grad():
         masks = render_silhouettes(d, cage_true.verts.to(dev), cams, backend="gsplat")
     targets = [SilhouetteTarget(m.float(), c, c.name) for m, c in zip(masks, cams, strict=True)]

@@ -13,7 +13,7 @@ import torch
 
 from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
-from cagegs_ns.image.camera import look_at_camera, orbit_cameras
+from cagegs_ns.cameras import circle_cameras, look_at_camera
 from cagegs_ns.image.fit import (
     SilhouetteFitConfig,
     SilhouetteTarget,
@@ -63,7 +63,7 @@ def _known_case(size: int = 32):
     )
     d = LinearCageDeformer.from_splats(splats, cage, dtype=torch.float32)
     center = (cage.verts.amax(0) + cage.verts.amin(0)) / 2
-    cams = orbit_cameras(center, 3.0, 2, size=size, fov_deg=45, elevation_deg=20, start_deg=30)
+    cams = circle_cameras(center, 3.0, 2, size=size, fov_deg=45, elevation_deg=20, start_deg=30)
     with torch.no_grad():
         masks = render_silhouettes(d, cage_true.verts, cams, backend="torch")
     targets = [SilhouetteTarget(m, c, c.name) for m, c in zip(masks, cams, strict=True)]
@@ -247,7 +247,7 @@ def test_gsplat_fit_of_the_real_lego_to_a_chair_keeps_its_best_step(lego, shared
     """The lego (a 3000-step splatfacto model) fitted to a chair's silhouette from training camera
     12 with gsplat: the cage returned is the one of the best IoU of the curve (re-rendered, it has
     that IoU), with and without early stopping, and when the curve falls."""
-    from cagegs_ns.image.camera import PinholeCamera
+    from cagegs_ns.cameras import PinholeCamera
     from cagegs_ns.image.target import source_cage_points
     from cagegs_ns.select import AxisBox
 

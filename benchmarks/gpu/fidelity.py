@@ -53,7 +53,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from cagegs_ns.cage.known_map import known_cage_map  # noqa: E402
-from cagegs_ns.eval.cameras import CameraSet, framing_distance, orbit_cameras, write_transforms  # noqa: E402
+from cagegs_ns.cameras import CameraSet, framing_distance, orbit_cameras, write_transforms  # noqa: E402
 from cagegs_ns.eval.mesh_render import (  # noqa: E402
     MeshPart,
     MeshRenderer,
@@ -346,7 +346,7 @@ def make_cages(
 ) -> tuple[Cage, Cage]:
     """Fit the template around the splat's opaque centres and the mesh (run frame); deform it by
     :func:`known_cage_map`; write both cages and the map's parameters."""
-    from cagegs_ns.eval.render import points_to_run_frame
+    from cagegs_ns.cameras import points_to_run_frame
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
     from cagegs_ns.io.mesh import write_obj
 
@@ -1113,7 +1113,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     bg = (1.0, 1.0, 1.0) if args.background == "white" else (0.0, 0.0, 0.0)
     mesh = prepare_mesh(meta)
     if args.ceiling is not None and not args.reference_splats:
-        from cagegs_ns.eval.render import points_to_run_frame
+        from cagegs_ns.cameras import points_to_run_frame
 
         mesh = mesh.with_verts(points_to_run_frame(mesh.all_verts(), args.ceiling))
     splats, source = _load_source(args, mesh)
@@ -1150,7 +1150,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     tcams = CameraSet(tcams.c2w, tcams.fx * size / tcams.width, tcams.fy * size / tcams.width,
                       tcams.cx * size / tcams.width, tcams.cy * size / tcams.width, size, size)  # fmt: skip
     if args.ceiling is not None and not args.reference_splats:
-        from cagegs_ns.eval.render import to_run_frame
+        from cagegs_ns.cameras import to_run_frame
 
         tcams = to_run_frame(tcams, args.ceiling)
     tgt = renderer.render(mesh, tcams)
@@ -1173,7 +1173,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     if args.finer_edge > 0:
         fine = prepare_mesh({**meta, "max_edge": args.finer_edge})
         if args.ceiling is not None and not args.reference_splats:
-            from cagegs_ns.eval.render import points_to_run_frame
+            from cagegs_ns.cameras import points_to_run_frame
 
             fine = fine.with_verts(points_to_run_frame(fine.all_verts(), args.ceiling))
 

@@ -44,8 +44,8 @@ def _cameras(config: Path) -> dict[str, object]:
 def cmd_silhouette(args) -> None:
     import trimesh
 
-    from cagegs_ns.image.camera import cameras_from_run
     from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+    from cagegs_ns.ns.cameras import cameras_from_run
     from cagegs_ns.objects import find_object, run_cameras
     from cagegs_ns.targets import up_rotation
 

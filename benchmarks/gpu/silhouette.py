@@ -29,12 +29,13 @@ import torch
 
 from cagegs_ns.cage.known_map import known_cage_map
 from cagegs_ns.cage.template import fit_template, icosphere
-from cagegs_ns.image.camera import PinholeCamera, cameras_from_run, orbit_cameras
+from cagegs_ns.cameras import PinholeCamera, circle_cameras
 from cagegs_ns.image.fit import SilhouetteFitConfig, cage_scale, relative_cage_error, render_silhouettes
 from cagegs_ns.image.linear_deform import LinearCageDeformer
 from cagegs_ns.image.target import resolve_image_or_text_target, run_silhouette_fit, source_cage_points
 from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
 from cagegs_ns.io.mesh import write_obj
+from cagegs_ns.ns.cameras import cameras_from_run
 from cagegs_ns.types import Cage
 
 
@@ -64,7 +65,9 @@ def _pick_cameras(config: Path, indices: list[int] | None, cage: Cage, up: int, 
         notes.append(f"run cameras unavailable ({type(e).__name__}: {e}); using orbit cameras")
     center = (cage.verts.amax(0) + cage.verts.amin(0)) / 2
     radius = 2.2 * cage_scale(cage)
-    cams = orbit_cameras(center, radius, 3, size=size, fov_deg=50, elevation_deg=25, up_axis=up, start_deg=20)
+    cams = circle_cameras(
+        center, radius, 3, size=size, fov_deg=50, elevation_deg=25, up_axis=up, start_deg=20
+    )
     return cams, {"source": "orbit", "radius": radius}
 
 

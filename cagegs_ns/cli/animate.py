@@ -15,7 +15,6 @@ Examples:
 from __future__ import annotations
 
 import json
-import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,34 +148,7 @@ def run_field(run: RunDeformation) -> Any:
     )
 
 
-# ---------------------------------------------------------------------- cameras and video
-
-
-def orbit_cameras(center: Tensor, radius: float, count: int, width: int, height: int, turns: float = 1.0):
-    """`count` nerfstudio cameras on a circle around ``center`` (z up, 20° above the horizon),
-    looking at it, 50° vertical field of view."""
-    from nerfstudio.cameras.cameras import Cameras, CameraType
-
-    c2ws = []
-    elev = math.radians(20.0)
-    for i in range(count):
-        a = 2 * math.pi * turns * i / max(count, 1)
-        eye = center + radius * torch.tensor(
-            [math.cos(a) * math.cos(elev), math.sin(a) * math.cos(elev), math.sin(elev)], dtype=center.dtype
-        )
-        forward = torch.nn.functional.normalize(center - eye, dim=0)
-        right = torch.nn.functional.normalize(
-            torch.linalg.cross(forward, torch.tensor([0.0, 0.0, 1.0])), dim=0
-        )
-        up = torch.linalg.cross(right, forward)
-        # OpenGL camera: x right, y up, looking along −z
-        c2ws.append(torch.cat([torch.stack([right, up, -forward], 1), eye[:, None]], 1))
-    fy = 0.5 * height / math.tan(math.radians(25.0))
-    return Cameras(
-        camera_to_worlds=torch.stack(c2ws).float(),
-        fx=fy, fy=fy, cx=width / 2, cy=height / 2, width=width, height=height,
-        camera_type=CameraType.PERSPECTIVE,
-    )  # fmt: skip
+# ---------------------------------------------------------------------- video
 
 
 class ImageWriter:
@@ -277,7 +249,9 @@ def load_renderer(cmd: AnimateCommand, run: RunDeformation, count: int) -> Frame
         means = run.source.means.detach().cpu().double()
         lo, hi = means.quantile(0.02, dim=0), means.quantile(0.98, dim=0)
         width, height = cmd.resolution
-        cameras = orbit_cameras(
+        from cagegs_ns.ns.cameras import orbit_path
+
+        cameras = orbit_path(
             ((lo + hi) / 2).float(), 1.6 * float((hi - lo).norm()), count, width, height, cmd.orbit_turns
         )
     return FrameRenderer(model, cameras, count)

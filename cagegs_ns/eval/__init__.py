@@ -3,9 +3,10 @@
 Layers as in the rest of the package:
     - ``metrics``: pure tensor maths (Chamfer protocol, Gaussian statistics, PSNR/SSIM, LPIPS gate).
     - ``dino``: DINOv2 loading (offline) and the paper's directional similarity.
-    - ``cameras``: camera maths and nerfstudio ``transforms.json`` (no nerfstudio import).
+    - ``evaluate``: ``ns-cage-eval``'s evaluation of a run (target frame, scored Gaussians, results).
     - ``mesh_render``: textured meshes, adaptive refinement, an OpenGL (moderngl/EGL) renderer.
-    - ``render``: the nerfstudio edge (render a run from given cameras); imports nerfstudio lazily.
+    - the cameras are :mod:`cagegs_ns.cameras`; rendering a run with nerfstudio (and the render
+      metrics) is :mod:`cagegs_ns.ns.render`.
 
 Importing this package imports none of nerfstudio, moderngl or DINOv2.
 """

@@ -13,7 +13,7 @@ Rendering uses moderngl (optional dependency; ``pip install moderngl``) with a h
 (NVIDIA's EGL on the GPU machine, Mesa's llvmpipe on a CPU). Output images are premultiplied RGBA
 floats: RGB over black and coverage alpha, supersampled ``ssaa``² times (box filter).
 
-Conventions: V vertices, F faces of one part; cameras as in :mod:`cagegs_ns.eval.cameras`; UVs
+Conventions: V vertices, F faces of one part; cameras as in :mod:`cagegs_ns.cameras`; UVs
 with v up (OBJ style, what trimesh returns for OBJ and glTF alike).
 """
 
@@ -26,8 +26,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cagegs_ns.cameras import CameraSet, gl_projection
 from cagegs_ns.errors import CageGSError
-from cagegs_ns.eval.cameras import CameraSet, gl_projection
 
 
 @dataclass

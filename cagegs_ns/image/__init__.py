@@ -4,14 +4,8 @@ Importing this package imports neither nerfstudio nor gsplat nor matplotlib (eac
 inside the function that needs it).
 """
 
-from cagegs_ns.image.camera import (
-    PinholeCamera,
-    camera_from_dict,
-    cameras_from_run,
-    load_camera_json,
-    look_at_camera,
-    orbit_cameras,
-)
+from cagegs_ns.cameras import PinholeCamera, camera_from_dict, load_camera_json, look_at_camera
+from cagegs_ns.cameras import circle_cameras as orbit_cameras
 from cagegs_ns.image.fit import (
     SilhouetteFitConfig,
     SilhouetteFitReport,
@@ -41,7 +35,6 @@ __all__ = [
     "SilhouetteTarget",
     "TargetMask",
     "camera_from_dict",
-    "cameras_from_run",
     "classify_target",
     "extract_mask",
     "fit_cage_to_silhouettes",

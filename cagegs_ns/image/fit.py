@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cagegs_ns.image.camera import PinholeCamera
+from cagegs_ns.cameras import PinholeCamera
 from cagegs_ns.image.linear_deform import LinearCageDeformer
 from cagegs_ns.image.mask import resize_mask
 from cagegs_ns.image.render import pick_backend, render_alpha

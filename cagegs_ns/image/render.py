@@ -19,7 +19,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from cagegs_ns.image.camera import PinholeCamera
+from cagegs_ns.cameras import PinholeCamera
 
 Backend = Literal["auto", "gsplat", "torch"]
 

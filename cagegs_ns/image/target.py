@@ -32,8 +32,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
+from cagegs_ns.cameras import PinholeCamera, load_camera_json
 from cagegs_ns.errors import CageGSError
-from cagegs_ns.image.camera import PinholeCamera, cameras_from_run, load_camera_json
 from cagegs_ns.image.fit import (
     SilhouetteFitConfig,
     SilhouetteFitReport,
@@ -336,6 +336,8 @@ def resolve_image_or_text_target(
         cams = [c for p in jsons for c in load_camera_json(p, _opt_path(source_config))]
     else:
         assert source_config is not None
+        from cagegs_ns.ns.cameras import cameras_from_run  # the run's split, read by nerfstudio
+
         cams = [c for c, _ in cameras_from_run(source_config, [int(i) for i in _as_list(target_camera)])]
     return load_image_targets(targets, cams, config)
 
