@@ -196,7 +196,7 @@ def test_antialiased_reference_scales_a_small_gaussians_opacity_as_gsplat(fid):
     """Mip-Splatting's 2D filter (gsplat's 'antialiased' mode): a Gaussian of screen variance v pixels²
     along both axes is drawn with variance v + ε and its opacity times sqrt(v² / (v + ε)²); the
     classic mode draws the same footprint at full opacity."""
-    from cagegs_ns.eval.cameras import orbit_cameras
+    from cagegs_ns.cameras import orbit_cameras
 
     cams = orbit_cameras(1, np.zeros(3), 4.0, 40.0, 33, 33)
     vm, ks = fid._camera_matrices(cams, torch.device("cpu"))
