@@ -72,7 +72,7 @@ def near_field_entries(
         cameras: ``PinholeCamera`` s in the model frame.
         look_at: [3] the cameras' look-at point (default: from their poses).
     """
-    from cagegs_ns.objects import look_at_point
+    from cagegs_ns.select.objects import look_at_point
 
     b = before.detach().to("cpu", torch.float64)
     a = after.detach().to("cpu", torch.float64)

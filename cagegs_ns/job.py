@@ -38,7 +38,7 @@ from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
 from cagegs_ns.ops.deform import DeformField, DeformSettings, check_lambda, deform_splats, interpolate_cage
 from cagegs_ns.proxy import ProxySettings
-from cagegs_ns.select import SelectionSettings
+from cagegs_ns.select.settings import SelectionSettings, SelectMode, SourceFilter, check_choice, sample_filter
 from cagegs_ns.threads import Background, configure_threads
 from cagegs_ns.types import Cage, Splats
 
@@ -114,12 +114,13 @@ class Selection:
 
     num_samples: int = 30_000
     """Source and target points used to learn the cage."""
-    select: Literal["auto", "all"] = "auto"
+    select: SelectMode = "auto"
     """auto: find the object and move only it (the rest stays bitwise); all: move every Gaussian."""
     crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
     """xmin ymin zmin xmax ymax zmax: learn the cage from the Gaussians inside this box only."""
-    source_filter: Literal["none", "density"] = "none"
-    """density: leave scattered Gaussians (floaters, background) out of the cage; none: use every sample."""
+    source_filter: SourceFilter = "auto"
+    """density: leave scattered Gaussians (floaters, background) out of the cage; none: use every sample;
+    auto: density in an object's box (an oriented box, or the object found by default), none elsewhere."""
     obb_center: Optional[Tuple[float, float, float]] = None
     """Oriented box around one object of a scene, as ns-export's --obb-*: only it is deformed."""
     obb_rotation: Optional[Tuple[float, float, float]] = None
@@ -128,6 +129,10 @@ class Selection:
     """Full edge lengths of the oriented box."""
     scene: Annotated[SelectionSettings, tyro.conf.OmitArgPrefixes] = field(default_factory=SelectionSettings)
     """With an oriented box: the support under the object, its base, the fades at the box and support."""
+
+    def __post_init__(self) -> None:
+        check_choice(self.select, SelectMode, "--select")
+        check_choice(self.source_filter, SourceFilter, "--source-filter")
 
     def box(self):
         """The oriented box of ``obb_*`` (a :class:`cagegs_ns.select.OrientedBox`), None without one.
@@ -538,9 +543,10 @@ def plan(job: Job) -> Plan:
         raise CageGSError(f"--num-samples must be at least 100, got {job.selection.num_samples}")
     if tgt.transform is not None and len(tgt.transform) != 16:
         raise CageGSError(f"--target-transform needs 16 numbers (row-major 4x4), got {len(tgt.transform)}")
-    box = job.selection.crop_box
-    if box is not None and not all(a < b for a, b in zip(box[:3], box[3:], strict=True)):
-        raise CageGSError(f"--crop-box needs xmin ymin zmin xmax ymax zmax with min < max, got {box}")
+    if job.selection.crop_box is not None:
+        from cagegs_ns.select.boxes import AxisBox
+
+        AxisBox.from_flag(job.selection.crop_box)  # checks the crop box's values
     job.selection.box()  # checks the oriented box's flags
     if job.runtime.threads is not None and job.runtime.threads < 1:
         raise CageGSError(f"--threads must be at least 1, got {job.runtime.threads}")
@@ -736,10 +742,14 @@ def load_source(source: Source) -> SourceResult:
 
 
 def _filter_sparse_samples(
-    points: torch.Tensor, source_filter: str, device: torch.device | None = None
+    points: torch.Tensor,
+    source_filter: Literal["none", "density"],
+    device: torch.device | None = None,
+    crop_hint: bool = True,
 ) -> tuple[torch.Tensor, str | None, dict]:
     """Split the samples into a dense core and scattered Gaussians; with ``density`` keep the core.
     The neighbour search runs on ``device`` (default: the points'; on a GPU it needs no scipy).
+    ``crop_hint``: the warning may suggest a crop box (not within an oriented box).
     Returns (samples, a warning or None, report)."""
     from cagegs_ns.targets import split_sparse_samples
 
@@ -768,12 +778,8 @@ def _filter_sparse_samples(
             f"{what}: the cage is learned from the core (--source-filter density)",
             info,
         )
-    crop = " ".join(f"{v:.3g}" for v in box)
-    return (
-        points,
-        f"{what}; they shape the cage too: --source-filter density or --crop-box {crop} leaves them out",
-        info,
-    )
+    crop = f" or --crop-box {' '.join(f'{v:.3g}' for v in box)}" if crop_hint else ""
+    return (points, f"{what}; they shape the cage too: --source-filter density{crop} leaves them out", info)
 
 
 def select(
@@ -815,7 +821,7 @@ def select(
     points = sample_source_points(splats, selection.num_samples, crop_box=crop, seed=seed)
     if not density_check:
         return SelectionResult(points)
-    points, note, info = _filter_sparse_samples(points, selection.source_filter, device)
+    points, note, info = _filter_sparse_samples(points, sample_filter(selection.source_filter, False), device)
     return SelectionResult(points, {"source_density": info}, [note] if note else [])
 
 
@@ -833,10 +839,10 @@ def find_source_object(
     source_up: str = "y",
 ) -> SelectionResult | None:
     """The default selection: the object found by
-    :func:`cagegs_ns.objects.find_object` (with the run's training cameras where its dataset is
+    :func:`cagegs_ns.select.objects.find_object` (with the run's training cameras where its dataset is
     here) as one, so that only it moves (:func:`select_object_in_scene`). None when the found box
     holds nearly every Gaussian (:data:`ALL_IN_BOX`): then nothing needs keeping apart."""
-    from cagegs_ns.objects import find_object, run_cameras
+    from cagegs_ns.select.objects import find_object, run_cameras
 
     cameras, why = (None, "the source is a .ply") if source_config is None else run_cameras(source_config)
     found = find_object(splats.means, splats.opacities, cameras, up=source_up)
@@ -868,7 +874,7 @@ def find_source_object(
         found.report["support"] = "none (no cameras)"
     if cameras and selection.scene.support_up == "auto":
         # the cameras look down on the object: its support lies on their far side
-        from cagegs_ns.objects import look_at_point
+        from cagegs_ns.select.objects import look_at_point
 
         c2w = torch.stack([c.camera_to_world for c in cameras]).to(torch.float64)
         towards = (c2w[:, :3, 3] - look_at_point(c2w)).mean(0)
@@ -895,9 +901,10 @@ def select_object_in_scene(
     cameras: Any = None,
 ) -> SelectionResult:
     """The object in an oriented box: support plane, object Gaussians, and the dense core of the
-    object's samples (:func:`cagegs_ns.select.select_object`; scattered Gaussians in the box never
-    shape the cage or its base). With ``core`` ([N] bool) the cage's samples come from the object's
-    Gaussians in it; ``cameras`` (the training cameras, if known) are kept for the result guard."""
+    object's samples (:func:`cagegs_ns.select.select_object`; scattered Gaussians in the box shape
+    neither the cage nor its base, unless ``source_filter`` is ``none``). With ``core`` ([N] bool)
+    the cage's samples come from the object's Gaussians in it; ``cameras`` (the training cameras,
+    if known) are kept for the result guard."""
     from cagegs_ns.select import object_samples, select_object
 
     scene = select_object(splats.means, splats.opacities, box, selection.scene, seed=seed)
@@ -905,7 +912,8 @@ def select_object_in_scene(
     if core is not None and int((scene.moving & core).sum()) >= selection.scene.min_gaussians:
         sampled = replace(scene, moving=scene.moving & core)
     points = object_samples(splats, sampled, selection.num_samples, seed=seed)
-    points, note, info = _filter_sparse_samples(points, "density")
+    source_filter = sample_filter(selection.source_filter, True)
+    points, note, info = _filter_sparse_samples(points, source_filter, crop_hint=False)
     r = scene.report
     where = (
         "no support plane"
@@ -922,8 +930,8 @@ def select_object_in_scene(
 
 def selection_figure(splats: Splats, selection: SelectionResult, *, title: str | None = None) -> bytes:
     """``selection.png``: the Gaussians that move (red) among the others and the box
-    (:func:`cagegs_ns.objects.selection_png`)."""
-    from cagegs_ns.objects import selection_png
+    (:func:`cagegs_ns.select.objects.selection_png`)."""
+    from cagegs_ns.select.objects import selection_png
 
     scene = selection.scene
     r = scene.report
