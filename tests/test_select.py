@@ -308,3 +308,94 @@ def test_built_in_example_scene_floor_is_the_support():
     assert (sel.in_box & floor).any() and not (sel.moving & floor).any()
     assert float(sel.moving[chair].double().mean()) > 0.95
     assert torch.equal(sel.in_box, torch.from_numpy(b.within(scene.splats.means)))
+
+
+# ------------------------------------------------------------------------------------ the settings
+
+
+@pytest.mark.parametrize(
+    ("make", "flag", "allowed"),
+    [
+        (lambda v: _job_selection(select=v), "--select", "auto, all"),
+        (lambda v: _job_selection(source_filter=v), "--source-filter", "auto, none, density"),
+        (lambda v: SelectionSettings(support=v), "--support", "auto, none"),
+        (lambda v: SelectionSettings(support_up=v), "--support-up", "auto, x, y, z, -x, -y, -z"),
+        (lambda v: SelectionSettings(base=v), "--base", "pin, free"),
+    ],
+)
+def test_every_selection_choice_is_checked(make, flag, allowed):
+    """A value outside a setting's choices (another spelling of one of them, too) is one error line
+    naming them all, not another choice in disguise."""
+    for bad in ("Density", "ALL", "Auto", "", "+y"):
+        with pytest.raises(CageGSError) as err:
+            make(bad)
+        assert str(err.value) == f"{flag} must be one of {allowed}, got {bad!r}"
+    for good in allowed.split(", "):
+        make(good)
+
+
+def _job_selection(**kwargs):
+    from cagegs_ns.job import Selection
+
+    return Selection(**kwargs)
+
+
+def _with_floaters(splats, box, n: int = 200, seed: int = 5):
+    """``splats`` and ``n`` opaque Gaussians scattered through the upper half of ``box``."""
+    from cagegs_ns.types import Splats
+
+    rng = np.random.default_rng(seed)
+    local = rng.uniform(-0.45, 0.45, (n, 3)) * np.array(box.scale)
+    local[:, 1] = np.abs(local[:, 1])
+    pts = torch.from_numpy(local) @ box.rotation_matrix.T + box.center_tensor
+    pick = torch.arange(n) % splats.num
+    floaters = splats.index(pick).replace(means=pts.to(splats.means.dtype), opacities=torch.full((n, 1), 4.0))
+    return Splats(
+        *[
+            torch.cat([a, b])
+            for a, b in zip(splats.as_dict().values(), floaters.as_dict().values(), strict=True)
+        ]
+    )
+
+
+def test_source_filter_is_honoured_in_an_oriented_box(scene):
+    """In an object's box auto leaves scattered Gaussians out of the cage's samples, exactly as
+    density does; none keeps them (the box's selection no longer filters whatever the setting);
+    on the whole model auto keeps them."""
+    from cagegs_ns.job import Selection, select
+
+    splats, _, box = scene
+    both = _with_floaters(splats, box)
+    flags = {"obb_center": box.center, "obb_rotation": box.rotation, "obb_scale": box.scale}
+    got = {}
+    for mode in ("auto", "density", "none"):
+        got[mode] = select(both, Selection(num_samples=3000, source_filter=mode, **flags), seed=0)
+    assert got["auto"].report["source_density"]["split"]
+    assert torch.equal(got["auto"].points, got["density"].points)
+    assert got["auto"].report["source_density"] == got["density"].report["source_density"]
+    assert got["density"].report["source_density"]["dropped"] > 0
+    assert got["density"].points.shape[0] < 3000
+    assert got["none"].report["source_density"]["filter"] == "none"
+    assert got["none"].points.shape[0] == 3000 and "dropped" not in got["none"].report["source_density"]
+    assert any("--source-filter density leaves them out" in n for n in got["none"].notes)
+    assert not any("--crop-box" in n for n in got["none"].notes)  # no crop box beside an oriented box
+    whole = select(both, Selection(num_samples=3000, select="all"), seed=0)
+    assert whole.report["source_density"]["filter"] == "none"
+
+
+def test_names_keep_their_import_paths():
+    """Every name that code, tests, benchmarks and docs import from ``cagegs_ns.select`` and
+    ``cagegs_ns.objects`` is still there, and is the one of the package's module."""
+    import cagegs_ns.objects as objects_shim
+    import cagegs_ns.select as select_pkg
+    from cagegs_ns.select import objects
+
+    for name in ("AxisBox", "BasePin", "Box", "ObjectFrame", "OrientedBox", "SUPPORT_THICKER", "SceneDeformation",
+                 "Selection", "SelectionSettings", "SupportPlane", "UP_CHOICES", "blend_field", "box_local",
+                 "buffers_of", "deform_scene", "fade_widths", "fit_support_plane", "lowest_point_report",
+                 "matrix_to_rpy", "object_frame", "object_samples", "pin_base", "place_cages", "rpy_to_matrix",
+                 "scatter_splats", "scene_weights", "seam_metric", "select_object"):  # fmt: skip
+        assert getattr(select_pkg, name) is not None, name
+    for name in ("FoundObject", "find_object", "look_at_point", "run_cameras", "selection_png", "seen_fraction",
+                 "knn_spacing", "dense_clusters", "OPAQUE", "SEEN_BY", "MIN_CORE", "PAD", "SCATTERED"):  # fmt: skip
+        assert getattr(objects_shim, name) is getattr(objects, name), name
