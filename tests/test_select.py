@@ -334,6 +334,16 @@ def test_every_selection_choice_is_checked(make, flag, allowed):
         make(good)
 
 
+@pytest.mark.parametrize(
+    ("name", "bad"),
+    [("contact_band", 0.5), ("face_band", -0.1), ("plane_threshold", float("nan")), ("cut_fraction", 0.7),
+     ("max_fade_stretch", 1.0), ("scattered_ratio", 0.5), ("min_gaussians", 0)],
+)  # fmt: skip
+def test_selection_numbers_are_checked(name, bad):
+    with pytest.raises(CageGSError, match=f"^selection {name.replace('_', '-')} must be .*, got {bad}$"):
+        SelectionSettings(**{name: bad})
+
+
 def _job_selection(**kwargs):
     from cagegs_ns.job import Selection
 

@@ -103,6 +103,12 @@ class SelectionSettings:
                 raise CageGSError(f"selection {name.replace('_', '-')} must be in [0, 0.5), got {v}")
         if not (math.isfinite(self.max_fade_stretch) and self.max_fade_stretch > 1):
             raise CageGSError(f"selection max-fade-stretch must be > 1, got {self.max_fade_stretch}")
+        if not (math.isfinite(self.scattered_ratio) and self.scattered_ratio > 1):
+            raise CageGSError(f"selection scattered-ratio must be > 1, got {self.scattered_ratio}")
+        if not (isinstance(self.min_gaussians, int) and self.min_gaussians >= 1):
+            raise CageGSError(
+                f"selection min-gaussians must be a whole number >= 1, got {self.min_gaussians}"
+            )
         check_choice(self.support, SupportMode, "--support")
         check_choice(self.support_up, SupportUp, "--support-up")
         check_choice(self.base, BaseMode, "--base")
