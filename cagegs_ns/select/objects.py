@@ -100,7 +100,7 @@ def seen_fraction(points: Tensor, cameras: Sequence[Any], chunk: int = 1_000_000
 
     Args:
         points: [N, 3] centres in the model's frame.
-        cameras: :class:`cagegs_ns.eval.cameras.PinholeCamera` s in the same frame.
+        cameras: :class:`cagegs_ns.cameras.PinholeCamera` s in the same frame.
         chunk: points projected at once.
     """
     pts = points.detach().to("cpu", torch.float64)
