@@ -9,7 +9,7 @@ The library entry point is a job description and :func:`run`::
     outcome = run(job)          # outcome.config_path, outcome.report, outcome.splats, outcome.timings
 
 A job is a tree of small dataclasses (:class:`Source`, :class:`Target` or :class:`ManualCages`,
-:class:`Selection`, :class:`CageLearnConfig`, :class:`DeformSettings`, :class:`ProxySettings`,
+:class:`SelectionSpec`, :class:`CageLearnConfig`, :class:`DeformSettings`, :class:`ProxySettings`,
 :class:`Output`, :class:`Runtime`); :func:`run` calls the stages of :mod:`cagegs_ns.job` in order, each of which can
 also be called alone. ``ns-cage-deform`` builds the same job from its flags.
 
@@ -25,8 +25,10 @@ from cagegs_ns.job import (
     ManualCages,
     Outcome,
     Output,
+    Report,
     Runtime,
     Selection,
+    SelectionSpec,
     Source,
     Target,
     run,
@@ -45,8 +47,10 @@ __all__ = [
     "Outcome",
     "Output",
     "ProxySettings",
+    "Report",
     "Runtime",
     "Selection",
+    "SelectionSpec",
     "SilhouetteFitConfig",
     "Source",
     "Splats",

@@ -415,7 +415,7 @@ def test_inverted_learned_cage_fails_with_the_frame_flags(tmp_path, source, caps
     at --source-up/--target-up and the yaw search, and writes nothing."""
     import numpy as np
 
-    import cagegs_ns.job as job_mod
+    import cagegs_ns.job.cage_stage as job_mod
     from cagegs_ns.cage.learn import learn_cages
     from cagegs_ns.io.ply import write_gaussian_ply
 
@@ -447,7 +447,7 @@ def test_learned_cage_that_folds_in_places_is_repaired(tmp_path, source, capsys,
     the deformed cage off the fold (and reports it), and no written Gaussian is folded."""
     import numpy as np
 
-    import cagegs_ns.job as job_mod
+    import cagegs_ns.job.cage_stage as job_mod
     from cagegs_ns.cage.learn import learn_cages
     from cagegs_ns.ops.covariance import det3
     from cagegs_ns.ops.jacobian import exact_jacobian

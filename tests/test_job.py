@@ -19,11 +19,13 @@ from cagegs_ns.errors import CageGSError
 from cagegs_ns.io.mesh import write_obj
 from cagegs_ns.io.ply import read_gaussian_ply, write_gaussian_ply
 from cagegs_ns.job import (
+    REPORT_SCHEMA,
     Job,
     ManualCages,
     Output,
+    Report,
     Runtime,
-    Selection,
+    SelectionSpec,
     Source,
     Target,
     deform,
@@ -34,6 +36,7 @@ from cagegs_ns.job import (
     run,
     select,
 )
+from cagegs_ns.job.report import LearningReport, TargetReport
 from cagegs_ns.ops.deform import DeformSettings, deform_splats
 from cagegs_ns.types import CAGE_BUFFERS, Cage, Splats
 
@@ -89,9 +92,9 @@ def test_stages_alone_on_a_ply(ply_source, stretched_target, tmp_path):
     assert source.splats.num == 600 and source.config is None and source.label == "src.ply"
     target = resolve_target(Target(path=stretched_target), num_samples=500, seed=1)
     assert target.kind == "shape" and target.shape.points.shape == (500, 3)
-    sel = select(source.splats, Selection(num_samples=300), seed=0)
+    sel = select(source.splats, SelectionSpec(num_samples=300), seed=0)
     assert sel.points.shape == (300, 3)
-    boxed = select(source.splats, Selection(num_samples=300, crop_box=(-0.5, -0.3, -0.2, 0.0, 0.3, 0.2)))
+    boxed = select(source.splats, SelectionSpec(num_samples=300, crop_box=(-0.5, -0.3, -0.2, 0.0, 0.3, 0.2)))
     assert (boxed.points[:, 0] <= 0.0).all()
     job = _fast(Job())
     cages = learn_cage(sel.points, target.shape.points, job.learn, seed=0, progress=False)
@@ -164,6 +167,51 @@ def test_run_writes_a_run_with_the_schema_buffers(example_run, tmp_path):
     assert ckpt["pipeline"]["_model.cage_lambda"].item() == 0.5
     report = json.loads((outcome.config_path.parent / "deform_report.json").read_text())
     assert report["settings"]["deform"]["interpolation"] == 0.5
+    typed = Report.from_json(report)  # the run writer's entries are kept as extras
+    assert typed.schema == REPORT_SCHEMA and typed.learning is None and typed.extra["N"] == 2000
+    assert typed.to_json() == report
+
+
+def test_report_has_a_schema_and_round_trips_through_the_typed_report(ply_source, stretched_target, tmp_path):
+    """deform_report.json carries its layout's version, reads back into the typed Report (its
+    sections as dataclasses) and gives the same JSON again; run's returned report is the same."""
+    out = tmp_path / "out.ply"
+    job = _fast(
+        Job(
+            source=Source(ply=ply_source),
+            target=Target(path=stretched_target, yaw="auto"),
+            output=Output(output_ply=out, report_png=False),
+            runtime=Runtime(device="cpu", progress=False, threads=1),
+        )
+    )
+    outcome = run(job, report_extra={"batch": {"job_hash": "abc"}})
+    data = json.loads((tmp_path / "out.deform_report.json").read_text())
+    assert data["schema"] == REPORT_SCHEMA == 1 and next(iter(data)) == "schema"
+    report = Report.from_json(data)
+    assert isinstance(report.learning, LearningReport) and isinstance(report.target, TargetReport)
+    assert report.learning.chamfer_after == data["learning"]["chamfer_after"]
+    assert report.target.yaw_search is not None
+    assert (
+        report.target.frame.yaw_deg
+        == report.target.yaw_search.chosen_deg
+        == data["target"]["frame"]["yaw_deg"]
+    )
+    assert report.extra == {"batch": {"job_hash": "abc"}} and report.image_target is None
+    assert "image_target" not in data and "fold_repairs" not in data  # sections that do not apply
+    assert report.to_json() == data
+    assert json.loads(json.dumps(report.to_json())) == data
+    assert outcome.typed_report.to_json() == outcome.report
+    assert {k: v for k, v in outcome.report.items() if k != "timings"} == {
+        k: v for k, v in data.items() if k != "timings"
+    }
+    with pytest.raises(ValueError, match="newer"):
+        Report.from_json({**data, "schema": REPORT_SCHEMA + 1})
+
+
+def test_old_selection_name_is_the_selection_spec():
+    import cagegs_ns.job
+
+    assert cagegs_ns.Selection is cagegs_ns.SelectionSpec is cagegs_ns.job.Selection is SelectionSpec
 
 
 # ------------------------------------------------------------------------ one owner per setting
@@ -192,7 +240,7 @@ def test_learn_seed_device_and_target_scale_have_one_owner():
 def test_seed_reaches_learning(ply_source, stretched_target):
     source = load_source(Source(ply=ply_source))
     target = resolve_target(Target(path=stretched_target), num_samples=500, seed=1)
-    sel = select(source.splats, Selection(num_samples=400), seed=0)
+    sel = select(source.splats, SelectionSpec(num_samples=400), seed=0)
     learn = _fast(Job()).learn
     a = learn_cage(sel.points, target.shape.points, learn, seed=0, progress=False)
     b = learn_cage(sel.points, target.shape.points, learn, seed=0, progress=False)

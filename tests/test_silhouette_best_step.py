@@ -188,7 +188,7 @@ def _write_rgba(path, alpha: np.ndarray) -> None:
 def test_image_target_job_keeps_what_is_outside_the_cage(lego, shared_data, tmp_path):
     """ns-cage-deform --load-ply lego --target side.png --target-camera-json cam.json --crop-box ...:
     the object alone is fitted and the Gaussians outside its cage stay bitwise as they were."""
-    from cagegs_ns.job import Job, Output, Runtime, Selection, Source, Target, run
+    from cagegs_ns.job import Job, Output, Runtime, SelectionSpec, Source, Target, run
 
     cam = _lego_camera(32)
     (tmp_path / "cam.json").write_text(json.dumps(cam.to_json()))
@@ -198,7 +198,7 @@ def test_image_target_job_keeps_what_is_outside_the_cage(lego, shared_data, tmp_
     job = Job(
         source=Source(ply=shared_data / LEGO, up="z"),
         target=Target(path=tmp_path / "side.png", camera_json=tmp_path / "cam.json"),
-        selection=Selection(crop_box=LEGO_BOX, num_samples=4000),
+        selection=SelectionSpec(crop_box=LEGO_BOX, num_samples=4000),
         output=Output(output_ply=tmp_path / "out.ply", report_png=False),
         runtime=Runtime(device="cpu", progress=False),
     )

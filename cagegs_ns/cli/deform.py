@@ -24,7 +24,7 @@ from typing_extensions import Annotated
 from cagegs_ns.cage.learn import CageLearnConfig
 from cagegs_ns.errors import CageGSError
 from cagegs_ns.image.fit import SilhouetteFitConfig
-from cagegs_ns.job import Job, Selection, run
+from cagegs_ns.job import Job, SelectionSpec, run
 from cagegs_ns.ops.deform import DeformSettings, check_lambda
 from cagegs_ns.presets import preset_names
 from cagegs_ns.proxy import ProxySettings
@@ -87,7 +87,7 @@ class _BriefDeform(_DeformFlags):
 
 
 @dataclass
-class _BriefSelection(Selection):
+class _BriefSelection(SelectionSpec):
     """Which Gaussians shape the cage (the settings of an oriented box's scene: --help-all)."""
 
     scene: tyro.conf.Suppress[SelectionSettings] = field(default_factory=SelectionSettings)
