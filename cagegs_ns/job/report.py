@@ -172,7 +172,7 @@ class Report:
         for name in names[head:]:
             value = getattr(self, name)
             if value is not None:
-                out[name] = json_section(value)
+                out[name] = _json_section(value)
         return out
 
     @classmethod
@@ -199,13 +199,18 @@ class Report:
         return cls(**kwargs, extra=extra, schema=schema)
 
 
-def json_section(value: object) -> JsonValue:
+def _json_section(value: object) -> JsonValue:
     """A section as JSON: a dataclass without its optional fields that are None (those whose default
     is None), anything else by :func:`jsonable`."""
     if is_dataclass(value) and not isinstance(value, type):
         return {
-            f.name: json_section(getattr(value, f.name))
+            f.name: _json_section(getattr(value, f.name))
             for f in fields(value)
             if getattr(value, f.name) is not None or f.default is not None
         }
     return jsonable(value)
+
+
+def sections(**entries: object) -> JsonDict:
+    """The report entries of a stage result that are not None, as JSON."""
+    return {k: _json_section(v) for k, v in entries.items() if v is not None}

@@ -19,7 +19,7 @@ from cagegs_ns.job.report import (
     Report,
     TargetReport,
     YawSearch,
-    json_section,
+    sections,
 )
 from cagegs_ns.ops.deform import DeformField, DeformSettings
 from cagegs_ns.types import Cage, Splats
@@ -81,8 +81,7 @@ class TargetResult:
     @property
     def report(self) -> JsonDict:
         """The report's ``proxy_target`` / ``target`` entries (as JSON)."""
-        entries = {"proxy_target": self.proxy_report, "target": self.target_report}
-        return {k: json_section(v) for k, v in entries.items() if v is not None}
+        return sections(proxy_target=self.proxy_report, target=self.target_report)
 
 
 @dataclass
@@ -137,12 +136,7 @@ class SelectionResult:
     @property
     def report(self) -> JsonDict:
         """The report's ``source_density`` / ``selection`` / ``object`` entries."""
-        entries = {
-            "source_density": self.density,
-            "selection": self.scene_report,
-            "object": self.object_report,
-        }
-        return {k: v for k, v in entries.items() if v is not None}
+        return sections(source_density=self.density, selection=self.scene_report, object=self.object_report)
 
 
 @dataclass
@@ -180,12 +174,7 @@ class CageResult:
     @property
     def report(self) -> JsonDict:
         """The report's ``learning`` / ``image_target`` entries and the target's ``yaw_search``."""
-        entries = {
-            "yaw_search": self.yaw_search,
-            "learning": self.learning,
-            "image_target": self.image_target,
-        }
-        return {k: json_section(v) for k, v in entries.items() if v is not None}
+        return sections(yaw_search=self.yaw_search, learning=self.learning, image_target=self.image_target)
 
 
 @dataclass
