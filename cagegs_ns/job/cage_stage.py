@@ -10,7 +10,6 @@ from dataclasses import asdict
 from typing import TYPE_CHECKING, Callable, Literal
 
 import torch
-from rich.console import Console
 
 from cagegs_ns.cage.learn import CageLearnConfig, learn_cages
 from cagegs_ns.errors import CageGSError
@@ -18,12 +17,11 @@ from cagegs_ns.image.fit import SilhouetteFitConfig
 from cagegs_ns.job.report import JsonDict, LearningReport, YawSearch
 from cagegs_ns.job.results import CageResult, DeformResult, SelectionResult, TargetResult
 from cagegs_ns.job.spec import Target
+from cagegs_ns.job.stages import CONSOLE
 from cagegs_ns.types import Cage, Splats
 
 if TYPE_CHECKING:
     from cagegs_ns.image.target import ImageTargetSpec
-
-CONSOLE = Console(stderr=True, soft_wrap=True)
 
 
 def learn_cage_in_scene(
@@ -42,10 +40,10 @@ def learn_cage_in_scene(
     stands on the support), the cages brought back to the model's frame.
 
     Args:
-        selection: from :func:`select_object_in_scene`.
-        target_points: [Q, 3] target samples from :func:`resolve_target`.
+        selection: from :func:`~cagegs_ns.job.select_object_in_scene`.
+        target_points: [Q, 3] target samples from :func:`~cagegs_ns.job.resolve_target`.
         config: learning settings.
-        to_source_up: the up axis :func:`resolve_target` turned the target to (None: it left the
+        to_source_up: the up axis :func:`~cagegs_ns.job.resolve_target` turned the target to (None: it left the
             target y-up); the target is turned back to y-up first.
         yaw_auto, seed, keep_target_scale, device, progress: as for :func:`learn_cage`.
     """
@@ -87,7 +85,7 @@ def learn_cage(
     """Learns the cage pair carrying the source samples onto the target samples.
 
     Args:
-        points: [P, 3] source samples (from :func:`select`).
+        points: [P, 3] source samples (from :func:`~cagegs_ns.job.select`).
         target_points: [Q, 3] target samples in the source's up frame.
         config: learning settings.
         yaw_auto: first turn the target about ``source_up`` by the best of 0/90/180/270 degrees.
@@ -148,7 +146,7 @@ def learn_cage(
 
 
 def manual_cage(target: TargetResult) -> CageResult:
-    """The manual cage pair of :func:`resolve_target` as the job's cages."""
+    """The manual cage pair of :func:`~cagegs_ns.job.resolve_target` as the job's cages."""
     if target.manual is None:
         raise CageGSError("no manual cages: give --source-cage and --deformed-cage")
     cs, cd = target.manual
@@ -174,7 +172,7 @@ def silhouette_cage(
 
     Args:
         splats: the source Gaussians.
-        image: the image targets from :func:`resolve_target`.
+        image: the image targets from :func:`~cagegs_ns.job.resolve_target`.
         config: silhouette fit settings.
         learn: the template settings (template, margin, anisotropic_template) are used.
         points: source samples to fit the source cage around (default: the source's opaque means).

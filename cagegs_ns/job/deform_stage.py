@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
-from rich.console import Console
 
 from cagegs_ns.job.report import JsonDict, JsonValue
 from cagegs_ns.job.results import CageResult, DeformResult, SelectionResult
+from cagegs_ns.job.stages import CONSOLE
 from cagegs_ns.ops.deform import DeformField, DeformSettings, deform_splats, interpolate_cage
 from cagegs_ns.select import SelectionSettings
 from cagegs_ns.threads import Background
@@ -19,8 +19,6 @@ from cagegs_ns.types import Cage, Splats
 
 if TYPE_CHECKING:
     from cagegs_ns.guard import Verdict
-
-CONSOLE = Console(stderr=True, soft_wrap=True)
 
 
 def deform(
@@ -155,7 +153,7 @@ def report_files(
 
     With ``background`` the PNG is drawn in a thread that overlaps what the caller does next, and
     its entry is a function that waits for the bytes (and raises the drawing's error), which
-    :func:`write` and ``write_run`` call when they write the file. ``target_mesh`` (a proxy
+    :func:`~cagegs_ns.job.write` and ``write_run`` call when they write the file. ``target_mesh`` (a proxy
     target's vertices, faces and label) is drawn in a row of its own."""
     from cagegs_ns.cage.report import cage_report_drawing, report_drawing
     from cagegs_ns.io.mesh import obj_text

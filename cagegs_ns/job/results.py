@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 
 @dataclass
 class Plan:
-    """What :func:`plan` decided before any expensive work.
+    """What :func:`~cagegs_ns.job.plan` decided before any expensive work.
 
     Attributes:
         device: where the maths runs.
@@ -52,7 +52,7 @@ class Plan:
 
 @dataclass
 class TargetResult:
-    """What :func:`resolve_target` produced: exactly one of ``shape``, ``image`` or ``manual``.
+    """What :func:`~cagegs_ns.job.resolve_target` produced: exactly one of ``shape``, ``image`` or ``manual``.
 
     Attributes:
         kind: "shape", "image" or "manual".
@@ -198,7 +198,7 @@ class DeformResult:
 
 @dataclass
 class WriteResult:
-    """What :func:`write` wrote: the new run's config.yml and/or the .ply (None where not written)."""
+    """What :func:`~cagegs_ns.job.write` wrote: the new run's config.yml and/or the .ply (None where not written)."""
 
     config_path: Path | None = None
     ply_path: Path | None = None

@@ -26,7 +26,6 @@ from dataclasses import replace
 from typing import Callable
 
 import torch
-from rich.console import Console
 
 from cagegs_ns._version import __version__
 from cagegs_ns.errors import CageGSError
@@ -43,10 +42,8 @@ from cagegs_ns.job.report import JsonDict, Report, jsonable
 from cagegs_ns.job.results import DeformResult, Outcome, SourceResult
 from cagegs_ns.job.select_stage import select, selected_objects, selection_figure
 from cagegs_ns.job.spec import Job, Source
-from cagegs_ns.job.stages import load_source, plan, resolve_target, write
+from cagegs_ns.job.stages import CONSOLE, load_source, plan, resolve_target, write
 from cagegs_ns.threads import configure_threads
-
-CONSOLE = Console(stderr=True, soft_wrap=True)
 
 
 class _StageTimer:

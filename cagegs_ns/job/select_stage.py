@@ -9,18 +9,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
-from rich.console import Console
 
 from cagegs_ns.job.report import JsonDict
 from cagegs_ns.job.results import SelectionResult
 from cagegs_ns.job.spec import SelectionSpec
+from cagegs_ns.job.stages import CONSOLE
 from cagegs_ns.types import Splats
 
 if TYPE_CHECKING:
     from cagegs_ns.eval.cameras import PinholeCamera
     from cagegs_ns.select import Box
-
-CONSOLE = Console(stderr=True, soft_wrap=True)
 
 
 def _filter_sparse_samples(

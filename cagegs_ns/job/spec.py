@@ -167,7 +167,7 @@ _Group = tyro.conf.OmitArgPrefixes  # a group's fields keep their plain flag nam
 @dataclass
 class Job:
     """Everything a deformation needs. Build one in Python or with ``ns-cage-deform``; run it with
-    :func:`run`."""
+    :func:`~cagegs_ns.job.run`."""
 
     source: Annotated[Source, _Group] = field(default_factory=Source)
     """The model to deform."""

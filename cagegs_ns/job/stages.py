@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from cagegs_ns.select import Box
 
 CONSOLE = Console(stderr=True, soft_wrap=True)
+"""Where the job's stages print their progress and warnings (stderr)."""
 
 
 def pick_device(name: str) -> torch.device:
