@@ -6,7 +6,7 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -43,7 +43,7 @@ class Plan:
     """
 
     device: torch.device
-    target_kind: str
+    target_kind: Literal["shape", "image", "proxy", "manual"]
     run_dir: Path | None = None
     output_root: Path | None = None
     experiment_name: str | None = None
@@ -66,7 +66,7 @@ class TargetResult:
         notes: warnings for the user.
     """
 
-    kind: str
+    kind: Literal["shape", "image", "manual"]
     shape: TargetShape | None = None
     image: ImageTargetSpec | None = None
     manual: tuple[Cage, Cage] | None = None
@@ -158,7 +158,7 @@ class CageResult:
         outside: the ``--outside`` policy the deformation must use with this pair (None: the job's).
     """
 
-    method: str
+    method: Literal["learn", "manual", "silhouette"]
     cage_src: Cage
     cage_dst: Cage
     learned: LearnedCages | None = None
@@ -169,7 +169,7 @@ class CageResult:
     yaw_search: YawSearch | None = None
     notes: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
-    outside: str | None = None
+    outside: Literal["keep", "deform"] | None = None
 
     @property
     def report(self) -> JsonDict:
