@@ -17,7 +17,7 @@ import torch
 
 from cagegs_ns.cage.learn import CageLearnConfig
 from cagegs_ns.io.ply import read_gaussian_ply
-from cagegs_ns.job import Job, Output, Runtime, Selection, Source, Target, find_source_object, run
+from cagegs_ns.job import Job, Output, Runtime, SelectionSpec, Source, Target, find_source_object, run
 from cagegs_ns.objects import find_object, look_at_point, run_cameras
 
 DATA = Path(__file__).parent / "data" / "fruit_mattress"
@@ -84,7 +84,7 @@ def test_lego_ply_default_job_moves_only_the_object(lego, shared_data, tmp_path)
     job = Job(
         source=Source(ply=src, up="z"),
         target=Target(path=table, up="y"),
-        selection=Selection(num_samples=2000),
+        selection=SelectionSpec(num_samples=2000),
         learn=replace(CageLearnConfig(), num_steps=20, refine_steps=0),
         output=Output(output_ply=tmp_path / "out.ply"),
         runtime=Runtime(device="cpu", progress=False, threads=1),
@@ -114,7 +114,7 @@ def test_lego_select_all_deforms_every_gaussian(lego, shared_data, tmp_path):
     job = Job(
         source=Source(ply=shared_data.joinpath(*LEGO), up="z"),
         target=Target(path=table, up="y"),
-        selection=Selection(num_samples=2000, select="all"),
+        selection=SelectionSpec(num_samples=2000, select="all"),
         learn=replace(CageLearnConfig(), num_steps=5, refine_steps=0),
         output=Output(output_ply=tmp_path / "out.ply", report_png=False, force=True),
         runtime=Runtime(device="cpu", progress=False, threads=1),
@@ -138,7 +138,7 @@ def test_fruit_cameras_are_read_without_nerfstudio(fruit_run):
 def test_fruit_selection_is_the_fruit_on_its_support(fruit, fruit_run):
     """With the run's cameras the default selection is the apple and the banana: a small box at the
     cameras' look-at point, the mattress under them as its support; the room stays out."""
-    selected = find_source_object(fruit, Selection(num_samples=3000), source_config=fruit_run, source_up="z")
+    selected = find_source_object(fruit, SelectionSpec(num_samples=3000), source_config=fruit_run, source_up="z")
     assert selected is not None
     rep = selected.report["object"]
     assert rep["method"] == "cameras" and rep["cameras"] == 81
@@ -168,4 +168,4 @@ def test_a_clean_object_is_deformed_whole():
     splats = make_procedural_splats(n=4000, sh_degree=0, seed=0)
     found = find_object(splats.means, splats.opacities, None)
     assert not found.separates and found.report["outside_spacing_ratio"] < 1.5
-    assert find_source_object(splats, Selection(num_samples=1000)) is None
+    assert find_source_object(splats, SelectionSpec(num_samples=1000)) is None
