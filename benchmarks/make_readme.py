@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 from collections.abc import Callable
@@ -603,6 +604,12 @@ def _proxy(d: dict[str, Any]) -> Table:
     )  # fmt: skip
 
 
+def _outside_object(v: Any) -> str:
+    if v is None:
+        return "—"
+    return "none left" if isinstance(v, float) and math.isnan(v) else _num(v, 3)
+
+
 def _real_captures(d: dict[str, Any]) -> Table:
     rows = []
     for r in d["runs"]:
@@ -628,20 +635,26 @@ def _real_captures(d: dict[str, Any]) -> Table:
                 fit,
                 _num(r.get("outside_box_changed")) if "outside_box_changed" in r else "—",
                 _num(r.get("psnr_outside_box"), 3) if "psnr_outside_box" in r else "—",
-                _num(r["psnr_outside_object"], 3) if r.get("psnr_outside_object") is not None else "—",
+                _outside_object(r.get("psnr_outside_object")),
                 verdict,
+                "—" if r.get("export_exit_code") is None
+                else f"ok, {_num(r.get('export_num_gaussians'))}" if r["export_exit_code"] == 0
+                else f"exit {r['export_exit_code']}",
             ]
-        )
+        )  # fmt: skip
     return _table(
         ["source", "target", "object found by", "Gaussians that move", "support", "Chamfer / IoU",
          "outside the box changed", "PSNR outside the box (dB)", "… and outside the deformed cage (dB)",
-         "result guard"],
+         "result guard", "ns-export"],
         rows,
     ) + ["", f"splatfacto trained {d.get('train_iterations', 3000):,} steps; default flags (`--source-up z`, "
          "meshes `--target-up y`). \"Outside the box changed\" counts the Gaussians outside the object's "
          "box that differ bitwise from the source; the PSNR is over the pixels whose rays miss that box, "
          "so it also drops where the reshaped object itself reaches out of its source box (inf: identical); "
-         "the next column also leaves out the pixels whose rays meet the box around the deformed cage."
+         "the next column also leaves out the pixels whose rays meet the box around the deformed cage "
+         "(none left: every pixel of every view meets one of the two boxes). ns-export: `ns-export "
+         "gaussian-splat` of the written run and the Gaussians in its .ply (— : not exported; ns-export "
+         "leaves out nearly transparent Gaussians, opacity below 1/255: one of the lego's)."
     ] + [f"Not collected: {m['source']} → {m['target']} ({m['why']})." for m in d.get("runs_missing", [])]  # fmt: skip
 
 
@@ -804,7 +817,8 @@ SECTIONS: list[tuple[str, str, str, Renderer]] = [
         "`benchmarks/bench_proxy.py`: `--target-text` with the shap-e generator, first the generator alone "
         "(the pipeline's load; load + generation + the mesh written), then the whole job (text → proxy → "
         "cage → deform → write). Tiny: the tests' randomly initialised pipeline. Random weights: the "
-        "published model's size with random weights, where the real ones were not on the machine.",
+        "published model's size with random weights, where the real ones were not on the machine (a random "
+        "proxy: the job runs with `--force`, so that the result guard does not stop it before it is timed).",
         _proxy,
     ),
     (
