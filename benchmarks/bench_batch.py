@@ -91,9 +91,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
 
-    import torch
     import yaml
-    from _machine import load_average, machine_info, machine_slug, portable_command
+    from _machine import load_average, portable_command
 
     from cagegs_ns.example import make_procedural_target_mesh
     from cagegs_ns.ns.example_run import make_example_run
@@ -120,6 +119,7 @@ def main() -> None:
             for i in range(args.jobs):
                 cmd = [*deform, *common, "--seed", str(i), "--output-dir", str(tmp / "fresh")]
                 walls.append(timed(cmd + ["--timestamp", f"fresh_{i}"], env, args.timeout)[0])
+                print(f"fresh {i + 1}/{args.jobs}: {walls[-1]:.1f}s", flush=True)
             wall = time.perf_counter() - t0
             sides["fresh"] = {
                 "jobs": args.jobs,
@@ -163,8 +163,25 @@ def main() -> None:
             }
         else:
             raise SystemExit(f"unknown side {side!r} (fresh, warm, ray)")
-    for s in sides.values():
+        s = sides[side]
         s["jobs_per_minute"] = 60.0 * s["jobs"] / s["wall_s"]
+        print(
+            f"{side}: {s['jobs']} jobs in {s['wall_s']:.1f}s = {s['jobs_per_minute']:.2f} jobs/min",
+            flush=True,
+        )
+        # written after every side: a run cut off keeps the sides it measured
+        out = write_result(args, sides, extra, kernel, load_before)
+    result = json.loads(out.read_text())
+    if result["speedup_warm_over_fresh"]:
+        print(f"warm / fresh: {result['speedup_warm_over_fresh']:.2f}x")
+    print(f"wrote {out}")
+
+
+def write_result(args, sides: dict, extra: list[str], kernel: dict, load_before) -> Path:
+    """Write the sides measured so far; returns the result file."""
+    import torch
+    from _machine import load_average, machine_info, machine_slug, portable_command
+
     result = {
         "benchmark": "batch",
         "device": args.device,
@@ -190,11 +207,7 @@ def main() -> None:
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    for name, s in sides.items():
-        print(f"{name}: {s['jobs']} jobs in {s['wall_s']:.1f}s = {s['jobs_per_minute']:.2f} jobs/min")
-    if result["speedup_warm_over_fresh"]:
-        print(f"warm / fresh: {result['speedup_warm_over_fresh']:.2f}x")
-    print(f"wrote {out}")
+    return out
 
 
 if __name__ == "__main__":

@@ -644,15 +644,16 @@ def _real_captures(d: dict[str, Any]) -> Table:
         )  # fmt: skip
     return _table(
         ["source", "target", "object found by", "Gaussians that move", "support", "Chamfer / IoU",
-         "outside the box changed", "PSNR outside the box (dB)", "… and outside the deformed cage (dB)",
+         "outside the box changed", "PSNR outside the box (dB)", "… and outside the reshaped object's box (dB)",
          "result guard", "ns-export"],
         rows,
     ) + ["", f"splatfacto trained {d.get('train_iterations', 3000):,} steps; default flags (`--source-up z`, "
          "meshes `--target-up y`). \"Outside the box changed\" counts the Gaussians outside the object's "
          "box that differ bitwise from the source; the PSNR is over the pixels whose rays miss that box, "
          "so it also drops where the reshaped object itself reaches out of its source box (inf: identical); "
-         "the next column also leaves out the pixels whose rays meet the box around the deformed cage "
-         "(none left: every pixel of every view meets one of the two boxes). ns-export: `ns-export "
+         "the next column also leaves out the pixels whose rays meet the box around the reshaped object "
+         "(around its moved Gaussians; in the runs that predate it, around the deformed cage, which can "
+         "cover every pixel of every view: none left). ns-export: `ns-export "
          "gaussian-splat` of the written run and the Gaussians in its .ply (— : not exported; ns-export "
          "leaves out nearly transparent Gaussians, opacity below 1/255: one of the lego's)."
     ] + [f"Not collected: {m['source']} → {m['target']} ({m['why']})." for m in d.get("runs_missing", [])]  # fmt: skip

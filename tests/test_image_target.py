@@ -521,7 +521,11 @@ def test_run_from_source_camera_of_example_run(example_run, tmp_path):
     with torch.no_grad():
         target = render_silhouettes(d, _known_map(cage.verts), [small], backend="torch")[0]
     _write_rgba(tmp_path / "target.png", target.numpy())
-    spec = resolve_image_or_text_target(tmp_path / "target.png", target_camera=1, source_config=example_run)
+    from cagegs_ns.job.stages import _run_cameras
+
+    spec = resolve_image_or_text_target(
+        tmp_path / "target.png", target_camera=1, source_config=example_run, run_cameras=_run_cameras
+    )
     cfg = SilhouetteFitConfig(num_steps=8, backend="torch", mvc_samples=64, log_every=4)
     fit = run_silhouette_fit(splats, spec, cfg, device="cpu", progress=False)
     assert fit.cage_dst.verts.shape == fit.cage_src.verts.shape

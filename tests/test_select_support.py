@@ -174,13 +174,51 @@ def test_a_box_cutting_the_real_lego_stretches_no_gaussian_more_than_3x(shared_d
     assert torch.equal(out.splats.means[outside], splats.means[outside])
 
 
-def _fruit_ply(shared_data: Path) -> Path:
-    """The fruit_mattress capture (3000-step splatfacto, all Gaussians): ``CAGEGS_FRUIT_PLY`` or
-    ``gaussians/fruit_3k.compressed.ply`` in the shared data folder."""
-    path = Path(os.environ.get("CAGEGS_FRUIT_PLY", shared_data / "gaussians" / "fruit_3k.compressed.ply"))
+@pytest.mark.parametrize("turn", ["wall", "ceiling"])
+def test_the_real_lego_turned_onto_a_wall_keeps_its_base_plate_as_support(shared_data, turn):
+    """The real lego (100k Gaussians of a 3000-step splatfacto run) turned a quarter about x, so that
+    its base plate is a wall behind it (or half a turn: a ceiling above it), boxed as it stands: the
+    plate is found as the support, facing the lego, and the same Gaussians stay as when it stands
+    on the plate."""
+    from cagegs_ns.io.ply import read_gaussian_ply
+    from cagegs_ns.select import rpy_to_matrix
+
+    path = shared_data / "gaussians" / "lego_splatfacto3k_100k.compressed.ply"
+    if not path.is_file():
+        pytest.skip(f"{path} is not available")
+    splats = read_gaussian_ply(path)
+    box = OrientedBox.from_flags((0.0, 0.0, 0.2), (0, 0, 0), (2.6, 3.0, 2.0))
+    upright = select_object(splats.means, splats.opacities, box)
+    assert upright.plane is not None and float(upright.plane.normal[2]) > 0.95  # the plate, z up
+    angle = math.pi / 2 if turn == "wall" else math.pi
+    rot = torch.from_numpy(rpy_to_matrix(angle, 0.0, 0.0))
+    means = (splats.means.double() @ rot.T).float()
+    centre = rot @ torch.tensor(box.center, dtype=torch.float64)
+    turned_box = OrientedBox.from_flags(tuple(centre.tolist()), (angle, 0.0, 0.0), box.scale)
+    turned = select_object(means, splats.opacities, turned_box)
+    assert turned.plane is not None, turned.warnings
+    expected = rot @ upright.plane.normal
+    assert float(turned.plane.normal @ expected) > 0.99  # the wall (ceiling), facing the lego
+    assert (
+        abs(float(turned.plane.normal[2])) < 0.1 if turn == "wall" else float(turned.plane.normal[2]) < -0.95
+    )
+    same = int((turned.support & upright.support).sum()) / int((turned.support | upright.support).sum())
+    assert same > 0.95
+    assert int((turned.moving & upright.support).sum()) <= 0.01 * int(
+        upright.support.sum()
+    )  # the plate stays
+
+
+def _fruit_ply() -> Path:
+    """The fruit_mattress capture (3000-step splatfacto): ``CAGEGS_FRUIT_PLY`` (e.g. all its
+    Gaussians), else the 80k subsample committed under ``tests/data/fruit_mattress``."""
+    path = Path(os.environ.get("CAGEGS_FRUIT_PLY", FRUIT_SUBSAMPLE))
     if not path.is_file():
         pytest.skip(f"{path} is not available")
     return path
+
+
+FRUIT_SUBSAMPLE = Path(__file__).parent / "data" / "fruit_mattress" / "fruit_3k_80k.compressed.ply"
 
 
 APPLE_BOX = {
@@ -195,13 +233,13 @@ APPLE_BOX = {
 @pytest.mark.parametrize(
     "turn", [(0.0, 0.0), (35.0, 0.0), (45.0, 20.0)], ids=["as found", "rolled 35", "rolled 45 pitched 20"]
 )
-def test_the_mattress_under_the_real_apple_is_its_support(shared_data, turn):
+def test_the_mattress_under_the_real_apple_is_its_support(turn):
     """A phone capture (an apple and a banana on a soft mattress; splatfacto, 3000 steps): however
     the box around the apple is turned, the mattress (a thick, soft layer) is the support, with its
     normal up towards the apple, and the apple is the object."""
     from cagegs_ns.io.ply import read_gaussian_ply
 
-    splats = read_gaussian_ply(_fruit_ply(shared_data))
+    splats = read_gaussian_ply(_fruit_ply())
     roll, pitch, yaw = APPLE_BOX["rotation"]
     rotation = (roll + math.radians(turn[0]), pitch + math.radians(turn[1]), yaw)
     box = OrientedBox.from_flags(APPLE_BOX["center"], rotation, APPLE_BOX["scale"])
@@ -209,7 +247,7 @@ def test_the_mattress_under_the_real_apple_is_its_support(shared_data, turn):
     assert sel.plane is not None, sel.warnings
     assert float(sel.plane.normal[2]) > 0.95  # up (the capture's frame is z up), towards the apple
     assert abs(sel.plane.offset - (-0.548)) < 0.02
-    assert sel.report["support"] > 3000 and sel.report["object"] > 3000
+    assert min(sel.report["support"], sel.report["object"]) > 0.01 * splats.num
     # the apple (the top of the box's content) moves; the mattress far from it does not
     height = sel.plane.height(splats.means)
     assert bool(sel.moving[sel.in_box & (height > 0.1)].all())

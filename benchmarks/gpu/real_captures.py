@@ -16,7 +16,8 @@ object's core, its up axis turned onto the model's z): a user's photo of the sha
 the pixels whose camera rays miss the deformed run's selection box (from its deform_report.json):
 everything the object does not cover must look as it did. Where the reshaped object reaches out of
 that box, those pixels show the object, so ``psnr_outside_object`` also leaves out the pixels whose
-rays meet the box around the deformed cage (in the selection box's axes).
+rays meet the box around the reshaped object (the deformed run's Gaussians that moved, in the
+selection box's axes).
 """
 
 from __future__ import annotations
@@ -90,19 +91,25 @@ def _box_of_report(report: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray] | 
             np.asarray(box["scale"], dtype=np.float64) / 2)  # fmt: skip
 
 
-def _deformed_cage_box(report_path: Path, box) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The box, in the selection box's axes, around the run's deformed cage (``cage_deformed.obj``
-    beside its report), which holds the reshaped object; None without it."""
-    cage = Path(report_path).parent / "cage_deformed.obj"
-    if box is None or not cage.is_file():
+def _reshaped_object_box(
+    source_config: Path, report_path: Path, box
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The box, in the selection box's axes, around the reshaped object: the 0.5 %-99.5 % quantiles of
+    the deformed run's Gaussians that moved (those that differ from the source's); None without a
+    box, without moved Gaussians or when the two runs do not hold the same Gaussians."""
+    from cagegs_ns.io.checkpoint import find_latest_checkpoint, load_splatfacto_checkpoint
+
+    if box is None:
         return None
-    verts = [
-        [float(v) for v in line.split()[1:4]]
-        for line in cage.read_text().splitlines()
-        if line.startswith("v ")
-    ]
-    local = np.asarray(verts, dtype=np.float64) @ box[1]
-    lo, hi = local.min(0), local.max(0)
+    _, a, _ = load_splatfacto_checkpoint(find_latest_checkpoint(source_config))
+    _, b, _ = load_splatfacto_checkpoint(find_latest_checkpoint(Path(report_path).parent / "config.yml"))
+    if a.num != b.num:
+        return None
+    moved = (a.means != b.means).any(1).numpy()
+    if moved.sum() < 10:
+        return None
+    local = b.means[moved].double().numpy() @ box[1]
+    lo, hi = np.quantile(local, 0.005, axis=0), np.quantile(local, 0.995, axis=0)
     return box[1] @ ((lo + hi) / 2), box[1], (hi - lo) / 2
 
 
@@ -132,11 +139,11 @@ def _renders(folder: Path) -> dict[str, Path]:
 def cmd_psnr(args) -> None:
     report = json.loads(Path(args.report).read_text())
     box = _box_of_report(report)
-    reshaped = _deformed_cage_box(Path(args.report), box)
+    reshaped = _reshaped_object_box(Path(args.config), Path(args.report), box)
     src, dst = _renders(args.source), _renders(args.deformed)
     cams = _cameras(Path(args.config))
     sq, count, views = 0.0, 0, []
-    sq_obj, count_obj = 0.0, 0  # pixels that miss the selection box and the deformed cage's box
+    sq_obj, count_obj = 0.0, 0  # pixels that miss the selection box and the reshaped object's box
     for stem, path in src.items():
         if stem not in dst or stem not in cams:
             continue
@@ -162,10 +169,12 @@ def cmd_psnr(args) -> None:
            "worst_view_psnr": min((v["psnr"] for v in views), default=float("nan")), "box": report.get("selection", {}).get("box")}  # fmt: skip
     if reshaped is not None:
         out["psnr_outside_object"] = _psnr(sq_obj / count_obj if count_obj else float("nan"))
+        out["object_box_from"] = "moved Gaussians"
+        out["pixels_outside_object"] = count_obj // 3
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"PSNR outside the box {out['psnr_outside_box']:.2f} dB over {len(views)} views")
     if reshaped is not None:
-        print(f"PSNR outside the box and the deformed cage {out['psnr_outside_object']:.2f} dB")
+        print(f"PSNR outside the box and the reshaped object's box {out['psnr_outside_object']:.2f} dB")
 
 
 def _psnr(mse: float) -> float:
@@ -250,6 +259,7 @@ def cmd_part(args) -> None:
             worst_view_psnr=p["worst_view_psnr"],
             views=p["views"],
             psnr_outside_object=p.get("psnr_outside_object"),
+            object_box_from=p.get("object_box_from", "deformed cage"),
         )
     rc_file = Path(args.export_rc) if args.export_rc else None
     if rc_file is not None and rc_file.is_file():

@@ -24,7 +24,7 @@ Call order in the job's stages (all errors are :class:`cagegs_ns.errors.CageGSEr
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -285,6 +285,7 @@ def resolve_image_or_text_target(
     proxy_settings: ProxySettings | None = None,
     device: str = "cpu",
     proxy_report: dict[str, Any] | None = None,
+    run_cameras: Callable[[PathLike, list[int]], list[PinholeCamera]] | None = None,
 ) -> Path | ImageTargetSpec:
     """Turn the target options into a shape file or image targets (the expensive part).
 
@@ -298,6 +299,9 @@ def resolve_image_or_text_target(
         proxy_settings: the proxy generator's settings (seed, steps, ...).
         device: where a proxy generator runs.
         proxy_report: when given, filled with what the proxy generator reports.
+        run_cameras: ``(source_config, indices) -> cameras``: the run's training cameras of those
+            indices (its dataparser's split), for ``target_camera``; the job passes
+            :func:`cagegs_ns.ns.cameras.cameras_from_run`'s, read by nerfstudio.
 
     Returns:
         A ``Path`` for shape and proxy targets (give it to ``load_target``; ``target_type`` of a
@@ -336,9 +340,9 @@ def resolve_image_or_text_target(
         cams = [c for p in jsons for c in load_camera_json(p, _opt_path(source_config))]
     else:
         assert source_config is not None
-        from cagegs_ns.ns.cameras import cameras_from_run  # the run's split, read by nerfstudio
-
-        cams = [c for c, _ in cameras_from_run(source_config, [int(i) for i in _as_list(target_camera)])]
+        if run_cameras is None:
+            raise CageGSError("internal: --target-camera needs the run's cameras (run_cameras)")
+        cams = run_cameras(source_config, [int(i) for i in _as_list(target_camera)])
     return load_image_targets(targets, cams, config)
 
 

@@ -30,6 +30,7 @@ from cagegs_ns.proxy import ProxySettings
 from cagegs_ns.types import Cage
 
 if TYPE_CHECKING:
+    from cagegs_ns.cameras import PinholeCamera
     from cagegs_ns.select import Box
 
 CONSOLE = Console(stderr=True, soft_wrap=True)
@@ -178,6 +179,13 @@ def read_manual_cages(source: Path, deformed: Path) -> tuple[Cage, Cage, list[st
     return cs, cd, notes
 
 
+def _run_cameras(config: Path | str, indices: list[int]) -> list[PinholeCamera]:
+    """The run's training cameras of ``indices``, read through its nerfstudio dataparser."""
+    from cagegs_ns.ns.cameras import cameras_from_run
+
+    return [c for c, _ in cameras_from_run(config, indices)]
+
+
 def resolve_target(
     target: Target,
     cages: ManualCages | None = None,
@@ -224,7 +232,7 @@ def resolve_target(
         resolved = resolve_image_or_text_target(
             target.path, target.kind, target.camera, target.camera_json, target.text, target.proxy_generator,
             source_config=source_config, work_dir=work.name, config=silhouette, image_proxy=target.image_proxy,
-            proxy_settings=proxy, device=device, proxy_report=proxy_report,
+            proxy_settings=proxy, device=device, proxy_report=proxy_report, run_cameras=_run_cameras,
         )  # fmt: skip
         if isinstance(resolved, ImageTargetSpec):
             result.kind, result.image, result.work_dir = "image", resolved, work
