@@ -6,7 +6,7 @@
 #
 # bench_batch.py: 20 jobs of a 200k-Gaussian splatfacto run (fresh processes, then one
 # ns-cage-batch command), then 5 of them through --backend ray on a local Ray instance when Ray is
-# installed (batch.json). --small runs 4 jobs of 20k Gaussians at the preview preset, to check the
+# installed (batch.json); JOBS sets the count of 20. --small runs 4 jobs of 20k Gaussians at the preview preset, to check the
 # script on a CPU first. OUT_DIR gets batch.json and batch_log.txt only.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -27,7 +27,7 @@ export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 if [ "$SMALL" = 1 ]; then
   ARGS="--n 20000 --jobs 4 --preset preview --ray-jobs 2"
 else
-  ARGS="--n 200000 --jobs 20 --preset default --ray-jobs 5"
+  ARGS="--n 200000 --jobs ${JOBS:-20} --preset default --ray-jobs 5"
 fi
 ORDER=fresh,warm
 $PY -c "import ray" 2>/dev/null && ORDER=fresh,warm,ray
