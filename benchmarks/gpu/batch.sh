@@ -6,8 +6,8 @@
 #
 # bench_batch.py: 20 jobs of a 200k-Gaussian splatfacto run (fresh processes, then one
 # ns-cage-batch command), then 5 of them through --backend ray on a local Ray instance when Ray is
-# installed (batch.json); JOBS sets the count of 20. --small runs 4 jobs of 20k Gaussians at the preview preset, to check the
-# script on a CPU first. OUT_DIR gets batch.json and batch_log.txt only.
+# installed (batch.json); JOBS sets the count of 20. --small runs 4 jobs of 20k Gaussians at the
+# preview preset, to check the script on a CPU first. OUT_DIR gets batch.json and batch_log.txt only.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT_DIR=$(mkdir -p "${1:?usage: batch.sh OUT_DIR [--device cpu] [--small]}" && cd "$1" && pwd)
