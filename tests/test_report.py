@@ -1,4 +1,6 @@
-"""The report figure (cagegs_ns.cage.report): its log-axis labels and the PNG it renders."""
+"""The report figures (cagegs_ns.cage.report, cagegs_ns.image.report, drawn with matplotlib through
+cagegs_ns.plotting): their log-axis labels, the PNGs they render, and what drawing one imports and
+writes."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import torch
 
 
 def test_decade_labels_are_plain_text_superscripts():
-    from cagegs_ns.figure import decade_label
+    from cagegs_ns.plotting import decade_label
 
     assert decade_label(1e-3) == "10⁻³"
     assert decade_label(1.0) == "10⁰"
@@ -95,19 +97,20 @@ def test_loss_panel_shows_every_curve():
     """The log axis spans the curves' meaningful values, not 1e-33 ... 1: a term that is ~0 sits on
     the floor, and a small but real term (1e-4) is inside the axis."""
     from cagegs_ns.cage.report import LOSS_RANGE_DECADES, _loss_panel
-    from cagegs_ns.figure import Figure
+    from cagegs_ns.plotting import new_figure
 
     steps = 50
     losses = [
         {"total": 1.0 - 0.01 * i, "chamfer": 0.5 - 0.005 * i, "mvc": 1e-33, "p2f": 1e-4 + 1e-6 * i}
         for i in range(steps)
     ]
-    ax = Figure(6, 4).add_axes((40, 20, 460, 300), legend=True)
-    _loss_panel(ax, losses)
-    lo, hi = ax.ylim
-    assert ax.ylog and lo <= 1e-4 and hi >= 1.0
+    ax = new_figure(6, 4, dpi=80).add_subplot()
+    _loss_panel(ax, losses, "loss")
+    lo, hi = ax.get_ylim()
+    assert ax.get_yscale() == "log" and lo <= 1e-4 and hi >= 1.0
     assert hi / lo <= 10 ** (LOSS_RANGE_DECADES + 1)
-    assert [c.label for c in ax._curves] == ["chamfer", "mvc", "p2f", "total"]
+    assert [line.get_label() for line in ax.get_lines()] == ["chamfer", "mvc", "p2f", "total"]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["chamfer", "mvc", "p2f", "total"]
 
 
 def _fresh_process(code: str) -> list[str]:
@@ -121,52 +124,87 @@ def _fresh_process(code: str) -> list[str]:
 
 
 _MATPLOTLIB_MODULES = "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))\n"
+"""Prints the matplotlib modules imported so far (none, before anything is drawn)."""
 
 
-def test_report_draws_without_importing_matplotlib():
-    """The report figure is drawn with numpy and Pillow: a fresh process that renders one never
-    imports matplotlib (about half a second), and the PNG shows the source's points and the cage."""
+def test_report_modules_import_no_matplotlib_and_the_png_shows_points_and_cage():
+    """Importing the package, the job and the report modules imports no matplotlib (it is imported
+    when a figure is drawn, and never pyplot); the drawn report shows the source's points and the
+    cage."""
     code = (
         "import io, sys, numpy as np, torch\n"
+        "import cagegs_ns, cagegs_ns.job, cagegs_ns.objects, cagegs_ns.image.report\n"
         "from PIL import Image\n"
         "from cagegs_ns.cage.report import render_cage_report\n"
         "from cagegs_ns.cage.template import fit_template, icosphere\n"
-        "pts = torch.randn(500, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))\n"
+        + _MATPLOTLIB_MODULES
+        + "pts = torch.randn(500, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))\n"
         "cage = fit_template(icosphere(42), pts, 0.1)\n"
         "png = render_cage_report(cage, cage.with_verts(cage.verts * 1.1), pts, title='a → b')\n"
-        "img = Image.open(io.BytesIO(png)).convert('RGB')\n"
-        "colours = set(map(tuple, np.asarray(img).reshape(-1, 3).tolist()))\n"
-        + _MATPLOTLIB_MODULES
-        + "print((0, 0, 0) in colours, any(b > 150 and r < 150 for r, g, b in colours))\n"
+        "img = np.asarray(Image.open(io.BytesIO(png)).convert('RGB')).astype(int)\n"
+        "dark = (img.sum(-1) < 150).sum()\n"
+        "bluish = ((img[..., 2] > 150) & (img[..., 0] < 150)).sum()\n"
+        "print(dark > 1000, bluish > 300, 'matplotlib.pyplot' in sys.modules)\n"
     )
     lines = _fresh_process(code)
-    assert lines[:2] == ["[]", "True True"], lines
+    assert lines[:2] == ["[]", "True True False"], lines
 
 
-def test_silhouette_report_draws_without_matplotlib_and_shows_the_masks(tmp_path):
-    """The silhouette fit's report: a fresh process draws it without importing matplotlib; each of
-    the first four views' rows shows the target, before, after and agreement images at the views'
-    own (wide) aspect, across the figure's width."""
+def test_drawing_a_report_writes_nothing_into_home(tmp_path):
+    """matplotlib keeps its config and font list in our cache folder (CAGEGS_CACHE), not in HOME's
+    ~/.config or ~/.cache, when the user has not chosen a folder (MPLCONFIGDIR)."""
+    import os
+    import subprocess
+    import sys
+
+    home, cache = tmp_path / "home", tmp_path / "cache"
+    home.mkdir()
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME")
+    }
+    env.update(HOME=str(home), CAGEGS_CACHE=str(cache))
+    code = (
+        "import torch\n"
+        "from cagegs_ns.cage.report import render_cage_report\n"
+        "from cagegs_ns.cage.template import fit_template, icosphere\n"
+        "pts = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))\n"
+        "cage = fit_template(icosphere(42), pts, 0.1)\n"
+        "assert render_cage_report(cage, cage, pts)[:4] == b'\\x89PNG'\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert list(home.rglob("*")) == []
+    assert list((cache / "matplotlib").glob("fontlist-*.json"))  # its font list went to our folder
+
+
+def test_silhouette_report_shows_the_masks(tmp_path):
+    """The silhouette fit's report: each of the first four views' rows shows the target, before,
+    after and agreement images at the views' own (wide) aspect, across the figure's width."""
     from PIL import Image
 
-    out = tmp_path / "silhouette.png"
-    code = (
-        "import sys, numpy as np\n"
-        "from cagegs_ns.image.fit import SilhouetteFitReport\n"
-        "from cagegs_ns.image.report import silhouette_report_png\n"
-        "h, w = 30, 60\n"
-        "target = np.zeros((h, w)); target[5:25, 10:50] = 1.0\n"
-        "before = np.zeros((h, w)); before[5:25, 20:40] = 1.0\n"
-        "curve = [{'step': float(s), 'loss': 1.0 / (1 + s), 'silhouette': 0.5 / (1 + s), 'mvc': 0.0,\n"
-        "          'iou': 0.5 + 0.04 * s} for s in range(0, 11, 2)]\n"
-        "r = SilhouetteFitReport(views=[f'v{i}' for i in range(5)], resolution=[(h, w)] * 5,\n"
-        "    iou_before=[0.5] * 5, iou_after=[0.9] * 5, loss_before=1.0, loss_after=0.1, curve=curve,\n"
-        "    num_gaussians=100, num_outside=0, backend='torch', seconds=1.0, max_offset=0.1, config={},\n"
-        "    targets=[target] * 5, before=[before] * 5, after=[target] * 5)\n"
-        f"open({str(out)!r}, 'wb').write(silhouette_report_png(r))\n" + _MATPLOTLIB_MODULES
-    )
-    assert _fresh_process(code)[0] == "[]"
-    img = np.asarray(Image.open(out).convert("RGB")).astype(np.int64)
+    from cagegs_ns.image.fit import SilhouetteFitReport
+    from cagegs_ns.image.report import silhouette_report_png
+
+    h, w = 30, 60
+    target = np.zeros((h, w))
+    target[5:25, 10:50] = 1.0
+    before = np.zeros((h, w))
+    before[5:25, 20:40] = 1.0
+    curve = [
+        {
+            "step": float(s),
+            "loss": 1.0 / (1 + s),
+            "silhouette": 0.5 / (1 + s),
+            "mvc": 0.0,
+            "iou": 0.5 + 0.04 * s,
+        }
+        for s in range(0, 11, 2)
+    ]
+    r = SilhouetteFitReport(views=[f"v{i}" for i in range(5)], resolution=[(h, w)] * 5, iou_before=[0.5] * 5,
+                            iou_after=[0.9] * 5, loss_before=1.0, loss_after=0.1, curve=curve, num_gaussians=100,
+                            num_outside=0, backend="torch", seconds=1.0, max_offset=0.1, config={},
+                            targets=[target] * 5, before=[before] * 5, after=[target] * 5)  # fmt: skip
+    img = np.asarray(Image.open(io.BytesIO(silhouette_report_png(r))).convert("RGB")).astype(np.int64)
     black = img.sum(-1) == 0
     assert img.shape[1] == 1100 and black.any()
     cols = np.nonzero(black.any(0))[0]

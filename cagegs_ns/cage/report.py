@@ -11,8 +11,8 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.cage.learn import LearnedCages
-from cagegs_ns.figure import CYCLE, Axes, Figure
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
+from cagegs_ns.plotting import CYCLE, log_y, new_figure, panel_title, png_bytes, points, segments
 from cagegs_ns.types import Cage
 
 # (horizontal axis, vertical axis, title) in a y-up frame.
@@ -186,10 +186,12 @@ def _render(
     with_loss = loss_title is not None
     heights = [1.0] * len(rows) + ([0.8] if with_loss else [])
     width, height = 13.0, 4.0 * sum(heights)  # inches
-    fig = Figure(width, height, dpi=80)
-    boxes = fig.grid(
-        heights,
+    fig = new_figure(width, height, dpi=80)
+    # fixed margins instead of a tight layout, which draws the whole figure once more
+    grid = fig.add_gridspec(
+        len(heights),
         3,
+        height_ratios=heights,
         left=0.45 / width,
         right=1.0 - 0.15 / width,
         bottom=0.5 / height,
@@ -199,41 +201,47 @@ def _render(
     )
     for r, (name, sets, cage_v) in enumerate(rows):
         for c, (ax_h, ax_v, view) in enumerate(_VIEWS):
-            ax = fig.add_axes(
-                boxes[r][c], title=f"{name} — {view}", equal=True, tick_size=7.0, max_intervals=6
-            )
+            ax = fig.add_subplot(grid[r, c])
             for pts, color in sets:
-                ax.points(pts[:, [ax_h, ax_v]], color, alpha=0.5, size=0.8)
+                points(ax, pts[:, [ax_h, ax_v]], color, alpha=0.5, size=0.8)
             if target_mesh is not None and r == 1:
-                ax.segments(target_mesh[0][:, :, [ax_h, ax_v]], "tab:orange", width=0.4, alpha=0.35)
+                segments(ax, target_mesh[0][:, :, [ax_h, ax_v]], "tab:orange", width=0.4, alpha=0.35)
             if cage_v is not None:
-                ax.segments(cage_v[edges][:, :, [ax_h, ax_v]], "k", width=0.6, alpha=0.7)
-                ax.points(cage_v[:, [ax_h, ax_v]], "k", size=2.0)
+                segments(ax, cage_v[edges][:, :, [ax_h, ax_v]], "k", width=0.6, alpha=0.7)
+                points(ax, cage_v[:, [ax_h, ax_v]], "k", size=2.0)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.locator_params(nbins=6)
+            ax.tick_params(labelsize=7)
+            panel_title(ax, f"{name} — {view}", 9)
     if with_loss:
-        loss_row = boxes[len(rows)]
-        box = (loss_row[0][0], loss_row[0][1], loss_row[-1][2], loss_row[-1][3])
-        _loss_panel(fig.add_axes(box, title=loss_title, xlabel="step", legend=True), losses)
+        _loss_panel(fig.add_subplot(grid[len(rows), :]), losses, loss_title)
     if title:
-        fig.suptitle(title, 0.15 * fig.dpi)
-    return fig.png()
+        fig.suptitle(title, y=1.0 - 0.15 / height, va="top", fontsize=12, parse_math=False)
+    return png_bytes(fig)
 
 
-def _loss_panel(ax: Axes, losses: list[dict[str, float]]) -> None:
-    if not losses:
-        return
-    keys = sorted({k for rec in losses for k in rec} - {"stage"})
-    steps = np.arange(len(losses), dtype=np.float64)
-    refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
-    if refine:  # the second stage: deformed-cage vertices optimised directly
-        ax.span_x(refine[0], refine[-1], "0.92")
-        ax.text(refine[0], 1.0, " cage refinement", size=7)
-    curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
-    lo, hi = loss_limits(curves)
-    ax.ylog, ax.ylim = True, (lo, hi)
-    colours = iter(CYCLE)
-    for k, vals in zip(keys, curves, strict=True):
-        shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
-        if k == "total":
-            ax.curve(steps, shown, "k", width=1.6, dashed=True, label=k)
-        else:
-            ax.curve(steps, shown, next(colours), width=1.0, label=k)
+def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
+    """The loss curves of a learned pair on ``ax`` (a matplotlib ``Axes``): every term and their
+    total (dashed) against the step on a log axis (:func:`loss_limits`), the refinement stage
+    shaded."""
+    if losses:
+        keys = sorted({k for rec in losses for k in rec} - {"stage"})
+        steps = np.arange(len(losses), dtype=np.float64)
+        refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
+        if refine:  # the second stage: deformed-cage vertices optimised directly
+            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
+            ax.text(refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top",
+                    fontsize=7)  # fmt: skip
+        curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
+        lo, hi = loss_limits(curves)
+        colours = iter(CYCLE)
+        for k, vals in zip(keys, curves, strict=True):
+            shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
+            if k == "total":
+                ax.plot(steps, shown, color="k", lw=1.6, ls="--", label=k)
+            else:
+                ax.plot(steps, shown, color=next(colours), lw=1.0, label=k)
+        log_y(ax, (lo, hi))
+        ax.legend(fontsize=8, ncol=len(keys))
+    ax.set_xlabel("step")
+    panel_title(ax, loss_title, 9)

@@ -29,8 +29,8 @@ def silhouette_report_png(
     fit, the deformed alpha of the best step (the cage kept), and an agreement overlay; below, the
     loss and IoU curves, the best step marked on both.
 
-    Drawn with :mod:`cagegs_ns.figure` (no matplotlib). Each row is as tall as its widest-to-
-    tallest view needs, so wide photographs leave no empty bands.
+    Each row is as tall as its widest-to-tallest view needs, so wide photographs leave no empty
+    bands.
 
     Args:
         report: the fit's report (with its images).
@@ -41,7 +41,7 @@ def silhouette_report_png(
         The PNG file's bytes.
     """
     from cagegs_ns.cage.report import loss_limits
-    from cagegs_ns.figure import CYCLE, Figure
+    from cagegs_ns.plotting import CYCLE, axes_at, log_y, new_figure, panel_title, png_bytes, points
 
     n = min(len(report.targets), MAX_VIEWS_SHOWN)
     thr = float(report.config.get("iou_threshold", 0.5))
@@ -61,15 +61,19 @@ def silhouette_report_png(
         y = rows_y[-1][1] + 6 * px
     curves_y = (y + title_h, y + title_h + 2.2 * dpi)
     height_px = curves_y[1] + 40 * px
-    fig = Figure(_WIDTH_IN, height_px / dpi, dpi=dpi)
+    fig = new_figure(_WIDTH_IN, height_px / dpi, dpi=dpi)
+    height_px = fig.bbox.height  # as the canvas rounds it
     fig.suptitle(
         f"{title}: mean IoU {report.mean_iou_before:.3f} → {report.mean_iou_after:.3f} "
         f"({report.num_gaussians:,} Gaussians, {report.backend})",
-        10 * px,
-        size=11,
+        y=1.0 - 10 * px / height_px,
+        va="top",
+        fontsize=11,
+        parse_math=False,
     )
     if more > 0:
-        fig.text(width / 2, 28 * px, f"(+{more} more views not shown)", size=8)
+        fig.text(0.5, 1.0 - 28 * px / height_px, f"(+{more} more views not shown)", ha="center", va="top",
+                 fontsize=8)  # fmt: skip
     for r, (y0, y1) in enumerate(rows_y):
         panels = [
             (report.targets[r], f"target: {report.views[r]}"),
@@ -79,20 +83,26 @@ def silhouette_report_png(
         ]
         for c, (img, label) in enumerate(panels):
             x0 = left + c * (cell_w + gap)
-            fig.add_axes((x0, y0, x0 + cell_w, y1), title=label, title_size=8).image(img)
+            ax = axes_at(fig, (x0, y0, x0 + cell_w, y1))
+            shown = np.clip(np.nan_to_num(np.asarray(img, dtype=np.float64)), 0.0, 1.0)
+            # an image keeps its aspect: the panel shrinks about its centre to fit it
+            ax.imshow(shown, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest", aspect="equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            panel_title(ax, label, 8)
 
     steps = np.array([row["step"] for row in report.curve], dtype=np.float64)
     mid = (left + right) / 2
-    style = {"xlabel": "step", "label_size": 8.0, "tick_size": 7.0, "title_size": 9.0}
-    loss_ax = fig.add_axes(
-        (left + 30 * px, curves_y[0], mid - 2 * gap, curves_y[1]),
-        title="loss terms",
-        ylog=True,
-        legend=True,
-        legend_size=7.0,
-        legend_columns=3,
-        **style,
-    )
+
+    def curve_panel(box: tuple[float, float, float, float], text: str):
+        ax = axes_at(fig, box)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        panel_title(ax, text, 9)
+        return ax
+
+    loss_ax = curve_panel((left + 30 * px, curves_y[0], mid - 2 * gap, curves_y[1]), "loss terms")
+    loss_lims = None
     if report.curve:
         keys = [k for k in report.curve[0] if k not in ("step", "iou")]
         values = []
@@ -102,31 +112,26 @@ def silhouette_report_png(
             values.append(vals)
         shown = [(k, v) for k, v in zip(keys, values, strict=True) if np.isfinite(v).any()]
         if shown:
-            lo, hi = loss_limits([v for _, v in shown])
-            loss_ax.ylim = (lo, hi)
+            loss_lims = loss_limits([v for _, v in shown])
             for i, (k, vals) in enumerate(shown):
-                colour = CYCLE[i % len(CYCLE)]
-                loss_ax.curve(
-                    steps, np.clip(vals, lo, hi), colour, width=1.5 if k == "loss" else 1.0, label=k
-                )
+                loss_ax.plot(steps, np.clip(vals, *loss_lims), color=CYCLE[i % len(CYCLE)],
+                             lw=1.5 if k == "loss" else 1.0, label=k)  # fmt: skip
+            loss_ax.legend(fontsize=7, ncol=3)
+    log_y(loss_ax, loss_lims)
     stopped = f", stopped at {report.steps_run}" if report.stopped_early else ""
-    iou_ax = fig.add_axes(
+    iou_ax = curve_panel(
         (mid + 2 * gap, curves_y[0], right, curves_y[1]),
-        title=f"mean IoU (best at step {report.best_step}{stopped})",
-        ylim=(0.0, 1.0),
-        **style,
+        f"mean IoU (best at step {report.best_step}{stopped})",
     )
     if report.iou_history:
-        iou_ax.curve(np.arange(len(report.iou_history)), report.iou_history, "tab:green", width=1.5)
+        iou_ax.plot(np.arange(len(report.iou_history)), report.iou_history, color="tab:green", lw=1.5)
     elif report.curve:
-        iou_ax.curve(steps, [row["iou"] for row in report.curve], "tab:green", width=1.5)
+        iou_ax.plot(steps, [row["iou"] for row in report.curve], color="tab:green", lw=1.5)
     if report.curve or report.iou_history:
         best = float(np.mean(report.iou_after)) if report.iou_after else 0.0
-        iou_ax.segments(np.array([[[report.best_step, 0.0], [report.best_step, 1.0]]]), "tab:red", width=1.0)
-        iou_ax.points(np.array([[report.best_step, best]]), "tab:red", size=6.0)
-        if loss_ax.ylim is not None:
-            lo, hi = loss_ax.ylim
-            loss_ax.segments(
-                np.array([[[report.best_step, lo], [report.best_step, hi]]]), "tab:red", width=1.0
-            )
-    return fig.png()
+        iou_ax.axvline(report.best_step, color="tab:red", lw=1.0)
+        points(iou_ax, np.array([[report.best_step, best]]), "tab:red", size=6.0)
+        if loss_lims is not None:
+            loss_ax.axvline(report.best_step, color="tab:red", lw=1.0)
+    iou_ax.set_ylim(0.0, 1.0)
+    return png_bytes(fig)

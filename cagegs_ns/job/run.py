@@ -43,7 +43,8 @@ from cagegs_ns.job.results import DeformResult, Outcome, SourceResult
 from cagegs_ns.job.select_stage import select, selected_objects, selection_figure
 from cagegs_ns.job.spec import Job, Source
 from cagegs_ns.job.stages import CONSOLE, load_source, plan, resolve_target, write
-from cagegs_ns.threads import configure_threads
+from cagegs_ns.plotting import start_import as start_plotting_import
+from cagegs_ns.threads import Background, configure_threads
 
 
 class _StageTimer:
@@ -99,6 +100,8 @@ def run(
     """
     threads = configure_threads(job.runtime.threads)
     location = plan(job)
+    if job.output.report_png:  # the figures' plotting library loads meanwhile, in a thread
+        start_plotting_import()
     device = location.device
     seed = job.runtime.seed
     timer = _StageTimer(device)
@@ -213,7 +216,8 @@ def run(
                 target_mesh=target.proxy_mesh,
             )
             if job.output.report_png and selection is not None and selection.scene is not None:
-                files["selection.png"] = selection_figure(splats, selection, title=source.label)
+                draw = selection_figure(splats, selection, title=source.label)
+                files["selection.png"] = Background(draw, name="cagegs-selection-png").result
             return {**files, **target.files}
 
     files = files_beside() if overlap else None

@@ -4,6 +4,7 @@ Gaussians are the object in its scene (an oriented box, or the object the defaul
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -209,16 +210,18 @@ def select_object_in_scene(
     return SelectionResult(points, info, notes, scene, cameras, scene_report=dict(r))
 
 
-def selection_figure(splats: Splats, selection: SelectionResult, *, title: str | None = None) -> bytes:
-    """``selection.png``: the Gaussians that move (red) among the others and the box
-    (:func:`cagegs_ns.select.objects.selection_png`)."""
-    from cagegs_ns.select.objects import selection_png
+def selection_figure(
+    splats: Splats, selection: SelectionResult, *, title: str | None = None
+) -> Callable[[], bytes]:
+    """``selection.png``'s drawing: the Gaussians that move (red) among the others and the box
+    (:func:`cagegs_ns.select.objects.selection_drawing`: gathered now, drawn when called)."""
+    from cagegs_ns.select.objects import selection_drawing
 
     scene = selection.scene
     r = scene.report
     head = f"{title} — " if title else ""
     text = f"{head}{r['object']:,} of {r['num_gaussians']:,} Gaussians move; {scene.box.describe()}"
-    return selection_png(splats.means, splats.opacities, scene.box, scene.moving, title=text)
+    return selection_drawing(splats.means, splats.opacities, scene.box, scene.moving, title=text)
 
 
 def selected_objects(

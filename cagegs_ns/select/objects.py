@@ -33,7 +33,9 @@ Conventions: N Gaussians, C cameras; geometry in float64.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Sequence
 
 import numpy as np
@@ -386,7 +388,23 @@ def selection_png(
         max_points: at most this many Gaussians are drawn per set (a seeded random subset).
         seed: seed of that subset.
     """
-    from cagegs_ns.figure import Figure
+    return selection_drawing(means, opacities, box, moving, title=title, max_points=max_points, seed=seed)()
+
+
+def selection_drawing(
+    means: Tensor,
+    opacities: Tensor,
+    box: Any,
+    moving: Tensor,
+    *,
+    title: str | None = None,
+    max_points: int = 60_000,
+    seed: int = 0,
+) -> Callable[[], bytes]:
+    """:func:`selection_png` in two steps: the points are brought into the box's frame on the CPU
+    now, and the function returned draws them (PNG bytes). The drawing reads none of the caller's
+    tensors, so it may run in another thread while the caller goes on. Arguments as for
+    :func:`selection_png`."""
     from cagegs_ns.select.boxes import box_local
 
     m = means.detach().to("cpu", torch.float64)
@@ -395,19 +413,33 @@ def selection_png(
     local = box_local(box, torch.where(finite[:, None], m, torch.zeros_like(m))).numpy()
     mov = moving.cpu().numpy() & finite.numpy()
     rest = (opac > OPAQUE).numpy() & finite.numpy() & ~mov
+    half = box.size.numpy() / 2
+    return partial(_draw_selection, local, rest, mov, half, title, max_points, seed)
+
+
+def _draw_selection(
+    local: np.ndarray,
+    rest: np.ndarray,
+    mov: np.ndarray,
+    half: np.ndarray,
+    title: str | None,
+    max_points: int,
+    seed: int,
+) -> bytes:
+    from cagegs_ns.plotting import equal_limits, new_figure, panel_title, png_bytes, points, segments
+
     gen = np.random.default_rng(seed)
 
     def subset(mask: np.ndarray) -> np.ndarray:
         idx = np.flatnonzero(mask)
         return idx if idx.size <= max_points else gen.choice(idx, max_points, replace=False)
 
-    half = box.size.numpy() / 2
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=np.float64)
     views = ((0, 1, "box x, y"), (0, 2, "box x, z"), (1, 2, "box y, z"))
     width, height = 13.0, 8.4
-    fig = Figure(width, height, dpi=80)
-    boxes = fig.grid([1.0, 1.0], 3, left=0.45 / width, right=1.0 - 0.15 / width, bottom=0.4 / height,
-                     top=1.0 - 0.75 / height, wspace=0.18, hspace=0.25)  # fmt: skip
+    fig = new_figure(width, height, dpi=80)
+    grid = fig.add_gridspec(2, 3, left=0.45 / width, right=1.0 - 0.15 / width, bottom=0.4 / height,
+                            top=1.0 - 0.75 / height, wspace=0.18, hspace=0.25)  # fmt: skip
     spread = np.quantile(local[rest | mov], [0.01, 0.99], axis=0) if (rest | mov).any() else None
     for r, scale in enumerate(("around the box", "the whole model")):
         for c, (i, j, name) in enumerate(views):
@@ -418,9 +450,8 @@ def selection_png(
                 lo = np.minimum(spread[0], -half) if spread is not None else -half
                 hi = np.maximum(spread[1], half) if spread is not None else half
                 xlim, ylim = (lo[i], hi[i]), (lo[j], hi[j])
-            ax = fig.add_axes(boxes[r][c], title=f"{scale} — {name}", equal=True, tick_size=7.0,
-                              xlim=xlim, ylim=ylim)  # fmt: skip
-            for mask, color in ((rest, (150, 150, 150)), (mov, "tab:red")):
+            ax = fig.add_subplot(grid[r, c])
+            for mask, color in ((rest, "#969696"), (mov, "tab:red")):
                 pts = local[subset(mask)]
                 keep = (
                     (pts[:, i] >= xlim[0])
@@ -428,9 +459,12 @@ def selection_png(
                     & (pts[:, j] >= ylim[0])
                     & (pts[:, j] <= ylim[1])
                 )
-                ax.points(pts[keep][:, [i, j]], color, alpha=0.5, size=0.8)
+                points(ax, pts[keep][:, [i, j]], color, alpha=0.5, size=0.8)
             outline = corners * half[[i, j]]
-            ax.segments(np.stack([outline[:-1], outline[1:]], 1), "k", width=1.0)
+            segments(ax, np.stack([outline[:-1], outline[1:]], 1), "k", width=1.0)
+            equal_limits(ax, xlim, ylim)
+            ax.tick_params(labelsize=7)
+            panel_title(ax, f"{scale} — {name}", 9)
     if title:
-        fig.suptitle(title, 0.15 * fig.dpi)
-    return fig.png()
+        fig.suptitle(title, y=1.0 - 0.15 / height, va="top", fontsize=12, parse_math=False)
+    return png_bytes(fig)
