@@ -2,9 +2,9 @@
 (never pyplot: no global figure state, so a figure may be drawn in a worker thread), each setting
 given per figure or per artist (matplotlib's global ``rcParams`` are left as they are).
 
-matplotlib is imported on the first drawing, not with the package; a job begins that import in a
-thread of its own (:func:`start_import`) so that its figures, drawn in worker threads once the cage
-is known, start at once. Before the import,
+matplotlib is imported on the first drawing, not with the package (a job's figures are drawn in a
+plotting process, which loads it while the job begins: :mod:`cagegs_ns.plotting_worker`). Before the
+import,
 :func:`cagegs_ns.io.cache_dirs.keep_tool_caches_private` points matplotlib's config and font-cache
 folder at ours unless the user chose one (``MPLCONFIGDIR``), so that drawing writes nothing into
 ``~/.config`` or ``~/.cache/matplotlib``.
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import math
-import sys
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -57,17 +56,6 @@ def _import_and_warm() -> None:
     segments(fig.add_axes((0.0, 0.0, 1.0, 1.0)), np.zeros((1, 2, 2)))
     log_y(fig.axes[0])
     png_bytes(fig)
-
-
-def start_import() -> None:
-    """Begins importing matplotlib (and loading its font) in a daemon thread, unless that was done
-    already. Failures are left for the drawing itself to raise."""
-    if "matplotlib.backends.backend_agg" in sys.modules:
-        return
-    from cagegs_ns.threads import Background
-
-    _use_private_caches()  # here, before the thread begins: it sets this process's environment
-    Background(_import_and_warm, name="cagegs-plotting-import")
 
 
 def new_figure(width: float, height: float, dpi: float) -> Figure:

@@ -96,7 +96,7 @@ def test_background_png_is_complete_when_the_command_returns(example_run, manual
 def test_loss_panel_shows_every_curve():
     """The log axis spans the curves' meaningful values, not 1e-33 ... 1: a term that is ~0 sits on
     the floor, and a small but real term (1e-4) is inside the axis."""
-    from cagegs_ns.cage.report import LOSS_RANGE_DECADES, _loss_panel
+    from cagegs_ns.drawings import LOSS_RANGE_DECADES, _loss_panel
     from cagegs_ns.plotting import new_figure
 
     steps = 50

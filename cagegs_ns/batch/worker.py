@@ -111,6 +111,10 @@ def execute(spec: Any, worker: str, log_dir: Path | None = None) -> JobResult:
     """
     from cagegs_ns.io.atomic import atomic_directory
     from cagegs_ns.job import run
+    from cagegs_ns.plotting_worker import keep_plotting_process
+
+    if spec.job.output.report_png:  # one plotting process serves this worker's jobs
+        keep_plotting_process()
 
     log = None if log_dir is None else Path(log_dir) / f"{spec.name}.log"
     t0 = time.perf_counter()

@@ -11,12 +11,10 @@ import torch
 from torch import Tensor
 
 from cagegs_ns.cage.learn import LearnedCages
+from cagegs_ns.drawings import LOSS_RANGE_DECADES, cage_report_png, loss_limits  # noqa: F401 (re-exported)
 from cagegs_ns.ops.mvc import mean_value_coordinates_chunked
-from cagegs_ns.plotting import CYCLE, log_y, new_figure, panel_title, png_bytes, points, segments
+from cagegs_ns.plotting_worker import draw_png
 from cagegs_ns.types import Cage
-
-# (horizontal axis, vertical axis, title) in a y-up frame.
-_VIEWS = ((0, 1, "front (x, y)"), (2, 1, "side (z, y)"), (0, 2, "top (x, z)"))
 
 
 def _np(t: Tensor) -> np.ndarray:
@@ -37,24 +35,6 @@ def _subsample(points: np.ndarray, count: int, seed: int) -> np.ndarray:
 def _edges(faces: np.ndarray) -> np.ndarray:
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     return np.unique(np.sort(e, axis=1), axis=0)
-
-
-LOSS_RANGE_DECADES = 6.0
-"""The loss panel spans at most this many decades below the largest value."""
-
-
-def loss_limits(curves: list[np.ndarray]) -> tuple[float, float]:
-    """Log-scale y limits that show every curve: from the lowest curve's typical values (its 5th
-    percentile of positive values) up to the largest value, at most :data:`LOSS_RANGE_DECADES`
-    decades apart (values below are drawn at the floor)."""
-    positive = [c[np.isfinite(c) & (c > 0)] for c in curves]
-    positive = [c for c in positive if c.size]
-    if not positive:
-        return 1e-3, 1.0
-    hi = max(float(c.max()) for c in positive)
-    lo = min(float(np.percentile(c, 5)) for c in positive)
-    lo = max(lo, hi * 10.0**-LOSS_RANGE_DECADES)
-    return lo / 1.5, hi * 1.5
 
 
 def render_report(
@@ -183,65 +163,4 @@ def _render(
         rows.append(("deformed + C_s→t over target", [(tgt, "tab:orange"), (deformed, "tab:green")], _np(vd)))
     else:
         rows.append(("deformed + C_s→t", [(deformed, "tab:green")], _np(vd)))
-    with_loss = loss_title is not None
-    heights = [1.0] * len(rows) + ([0.8] if with_loss else [])
-    width, height = 13.0, 4.0 * sum(heights)  # inches
-    fig = new_figure(width, height, dpi=80)
-    # fixed margins instead of a tight layout, which draws the whole figure once more
-    grid = fig.add_gridspec(
-        len(heights),
-        3,
-        height_ratios=heights,
-        left=0.45 / width,
-        right=1.0 - 0.15 / width,
-        bottom=0.5 / height,
-        top=1.0 - (0.75 if title else 0.3) / height,
-        wspace=0.18,
-        hspace=0.6 / (height / len(heights)),
-    )
-    for r, (name, sets, cage_v) in enumerate(rows):
-        for c, (ax_h, ax_v, view) in enumerate(_VIEWS):
-            ax = fig.add_subplot(grid[r, c])
-            for pts, color in sets:
-                points(ax, pts[:, [ax_h, ax_v]], color, alpha=0.5, size=0.8)
-            if target_mesh is not None and r == 1:
-                segments(ax, target_mesh[0][:, :, [ax_h, ax_v]], "tab:orange", width=0.4, alpha=0.35)
-            if cage_v is not None:
-                segments(ax, cage_v[edges][:, :, [ax_h, ax_v]], "k", width=0.6, alpha=0.7)
-                points(ax, cage_v[:, [ax_h, ax_v]], "k", size=2.0)
-            ax.set_aspect("equal", adjustable="datalim")
-            ax.locator_params(nbins=6)
-            ax.tick_params(labelsize=7)
-            panel_title(ax, f"{name} — {view}", 9)
-    if with_loss:
-        _loss_panel(fig.add_subplot(grid[len(rows), :]), losses, loss_title)
-    if title:
-        fig.suptitle(title, y=1.0 - 0.15 / height, va="top", fontsize=12, parse_math=False)
-    return png_bytes(fig)
-
-
-def _loss_panel(ax, losses: list[dict[str, float]], loss_title: str) -> None:
-    """The loss curves of a learned pair on ``ax`` (a matplotlib ``Axes``): every term and their
-    total (dashed) against the step on a log axis (:func:`loss_limits`), the refinement stage
-    shaded."""
-    if losses:
-        keys = sorted({k for rec in losses for k in rec} - {"stage"})
-        steps = np.arange(len(losses), dtype=np.float64)
-        refine = [i for i, rec in enumerate(losses) if rec.get("stage") == 2.0]
-        if refine:  # the second stage: deformed-cage vertices optimised directly
-            ax.axvspan(refine[0], refine[-1], color="0.92", lw=0)
-            ax.text(refine[0], 1.0, " cage refinement", transform=ax.get_xaxis_transform(), va="top",
-                    fontsize=7)  # fmt: skip
-        curves = [np.array([rec.get(k, np.nan) for rec in losses], dtype=np.float64) for k in keys]
-        lo, hi = loss_limits(curves)
-        colours = iter(CYCLE)
-        for k, vals in zip(keys, curves, strict=True):
-            shown = np.where(np.isfinite(vals) & (vals > 0), np.clip(vals, lo, hi), np.nan)
-            if k == "total":
-                ax.plot(steps, shown, color="k", lw=1.6, ls="--", label=k)
-            else:
-                ax.plot(steps, shown, color=next(colours), lw=1.0, label=k)
-        log_y(ax, (lo, hi))
-        ax.legend(fontsize=8, ncol=len(keys))
-    ax.set_xlabel("step")
-    panel_title(ax, loss_title, 9)
+    return draw_png(partial(cage_report_png, rows, edges, target_mesh, losses, loss_title, title))

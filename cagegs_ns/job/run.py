@@ -39,11 +39,11 @@ from cagegs_ns.job.cage_stage import (
 )
 from cagegs_ns.job.deform_stage import deform, deform_in_scene, guard_result, report_files
 from cagegs_ns.job.report import JsonDict, Report, jsonable
-from cagegs_ns.job.results import DeformResult, Outcome, SourceResult
+from cagegs_ns.job.results import DeformResult, Outcome, Plan, SourceResult
 from cagegs_ns.job.select_stage import select, selected_objects, selection_figure
 from cagegs_ns.job.spec import Job, Source
 from cagegs_ns.job.stages import CONSOLE, load_source, plan, resolve_target, write
-from cagegs_ns.plotting import start_import as start_plotting_import
+from cagegs_ns.plotting_worker import plotting_process
 from cagegs_ns.threads import Background, configure_threads
 
 
@@ -100,8 +100,18 @@ def run(
     """
     threads = configure_threads(job.runtime.threads)
     location = plan(job)
-    if job.output.report_png:  # the figures' plotting library loads meanwhile, in a thread
-        start_plotting_import()
+    # the figures are drawn in a plotting process, which starts now and loads matplotlib meanwhile
+    with plotting_process(job.output.report_png):
+        return _run(job, threads, location, load, report_extra)
+
+
+def _run(
+    job: Job,
+    threads: int,
+    location: Plan,
+    load: Callable[[Source], SourceResult] | None,
+    report_extra: JsonDict | None,
+) -> Outcome:
     device = location.device
     seed = job.runtime.seed
     timer = _StageTimer(device)

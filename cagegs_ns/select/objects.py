@@ -42,7 +42,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cagegs_ns.drawings import selection_figure_png
 from cagegs_ns.errors import CageGSError
+from cagegs_ns.plotting_worker import draw_png
 
 OPAQUE = 0.5
 """Gaussians with sigmoid(opacity) above this are the ones searched."""
@@ -414,57 +416,4 @@ def selection_drawing(
     mov = moving.cpu().numpy() & finite.numpy()
     rest = (opac > OPAQUE).numpy() & finite.numpy() & ~mov
     half = box.size.numpy() / 2
-    return partial(_draw_selection, local, rest, mov, half, title, max_points, seed)
-
-
-def _draw_selection(
-    local: np.ndarray,
-    rest: np.ndarray,
-    mov: np.ndarray,
-    half: np.ndarray,
-    title: str | None,
-    max_points: int,
-    seed: int,
-) -> bytes:
-    from cagegs_ns.plotting import equal_limits, new_figure, panel_title, png_bytes, points, segments
-
-    gen = np.random.default_rng(seed)
-
-    def subset(mask: np.ndarray) -> np.ndarray:
-        idx = np.flatnonzero(mask)
-        return idx if idx.size <= max_points else gen.choice(idx, max_points, replace=False)
-
-    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=np.float64)
-    views = ((0, 1, "box x, y"), (0, 2, "box x, z"), (1, 2, "box y, z"))
-    width, height = 13.0, 8.4
-    fig = new_figure(width, height, dpi=80)
-    grid = fig.add_gridspec(2, 3, left=0.45 / width, right=1.0 - 0.15 / width, bottom=0.4 / height,
-                            top=1.0 - 0.75 / height, wspace=0.18, hspace=0.25)  # fmt: skip
-    spread = np.quantile(local[rest | mov], [0.01, 0.99], axis=0) if (rest | mov).any() else None
-    for r, scale in enumerate(("around the box", "the whole model")):
-        for c, (i, j, name) in enumerate(views):
-            if r == 0:
-                lim = 1.6 * half
-                xlim, ylim = (-lim[i], lim[i]), (-lim[j], lim[j])
-            else:
-                lo = np.minimum(spread[0], -half) if spread is not None else -half
-                hi = np.maximum(spread[1], half) if spread is not None else half
-                xlim, ylim = (lo[i], hi[i]), (lo[j], hi[j])
-            ax = fig.add_subplot(grid[r, c])
-            for mask, color in ((rest, "#969696"), (mov, "tab:red")):
-                pts = local[subset(mask)]
-                keep = (
-                    (pts[:, i] >= xlim[0])
-                    & (pts[:, i] <= xlim[1])
-                    & (pts[:, j] >= ylim[0])
-                    & (pts[:, j] <= ylim[1])
-                )
-                points(ax, pts[keep][:, [i, j]], color, alpha=0.5, size=0.8)
-            outline = corners * half[[i, j]]
-            segments(ax, np.stack([outline[:-1], outline[1:]], 1), "k", width=1.0)
-            equal_limits(ax, xlim, ylim)
-            ax.tick_params(labelsize=7)
-            panel_title(ax, f"{scale} — {name}", 9)
-    if title:
-        fig.suptitle(title, y=1.0 - 0.15 / height, va="top", fontsize=12, parse_math=False)
-    return png_bytes(fig)
+    return partial(draw_png, partial(selection_figure_png, local, rest, mov, half, title, max_points, seed))
