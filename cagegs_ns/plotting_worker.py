@@ -60,14 +60,22 @@ def _read_exact(stream, size: int) -> bytes:
 
 
 def _send(stream, obj: object) -> None:
-    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(_HEADER.pack(len(data)) + data)
+    _send_pickled(stream, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _send_pickled(stream, data: bytes) -> None:
+    stream.write(_HEADER.pack(len(data)))
+    stream.write(data)
     stream.flush()
 
 
-def _receive(stream) -> object:
+def _receive_pickled(stream) -> bytes:
     (size,) = _HEADER.unpack(_read_exact(stream, _HEADER.size))
-    return pickle.loads(_read_exact(stream, size))
+    return _read_exact(stream, size)
+
+
+def _receive(stream) -> object:
+    return pickle.loads(_receive_pickled(stream))
 
 
 def serve() -> None:
@@ -84,14 +92,14 @@ def serve() -> None:
         pass
     while True:
         try:
-            draw = _receive(requests)
+            data = _receive_pickled(requests)
         except EOFError:
             return
         try:
-            answer: tuple[str, object] = ("png", draw())
+            answer: tuple[str, object] = ("png", pickle.loads(data)())
         except Exception as exc:  # noqa: BLE001 (the caller draws again itself and raises)
             answer = ("error", f"{type(exc).__name__}: {exc}")
-        del draw
+        del data
         try:
             _send(answers, answer)
         except (BrokenPipeError, OSError):
@@ -126,13 +134,17 @@ class PlotProcess:
 
     def draw(self, drawing: Callable[[], bytes]) -> bytes | None:
         """The PNG bytes the process draws from ``drawing``, or None where it could not (it failed,
-        or the process is gone; a process whose pipe broke is closed)."""
+        the drawing cannot be pickled, or the process is gone; a process whose pipe broke is closed)."""
+        try:
+            data = pickle.dumps(drawing, protocol=pickle.HIGHEST_PROTOCOL)
+        except (pickle.PickleError, TypeError, AttributeError, RecursionError):
+            return None
         with self._lock:  # one drawing at a time on the pipe
             proc = self._proc
             if proc is None or proc.poll() is not None:
                 return None
             try:
-                _send(proc.stdin, drawing)
+                _send_pickled(proc.stdin, data)
                 kind, value = _receive(proc.stdout)
             except (OSError, EOFError, pickle.PickleError, ValueError, TypeError, AttributeError):
                 self._close_locked(kill=True)

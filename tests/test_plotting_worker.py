@@ -138,3 +138,11 @@ def test_the_plotting_process_writes_nothing_into_home(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert list(home.rglob("*")) == []
     assert list((cache / "matplotlib").glob("fontlist-*.json"))
+
+
+def test_a_drawing_that_cannot_be_pickled_is_drawn_here():
+    from cagegs_ns.plotting_worker import draw_png, plotting_process
+
+    with plotting_process() as proc:
+        assert draw_png(lambda: b"here") == b"here"
+        assert proc.alive  # and the process stays for the next drawing
