@@ -147,13 +147,13 @@ class PlotProcess:
                 _send_pickled(proc.stdin, data)
                 kind, value = _receive(proc.stdout)
             except (OSError, EOFError, pickle.PickleError, ValueError, TypeError, AttributeError):
-                self._close_locked(kill=True)
+                self._close_locked()
                 return None
         return value if kind == "png" and isinstance(value, bytes) else None
 
     def close(self, kill: bool = False) -> None:
-        """Ends the process: its input closed (it exits once a drawing under way is done), killed
-        with ``kill`` or when it has not exited in a few seconds."""
+        """Ends the process once a drawing under way is done, or at once with ``kill`` (that drawing
+        is then made in its caller's process)."""
         proc = self._proc
         if kill and proc is not None:  # at once, even while a drawing holds the pipe
             try:
@@ -161,28 +161,21 @@ class PlotProcess:
             except OSError:
                 pass
         with self._lock:
-            self._close_locked(kill)
+            self._close_locked()
 
-    def _close_locked(self, kill: bool) -> None:
+    def _close_locked(self) -> None:
         proc, self._proc = self._proc, None
         if proc is None:
             return
-        try:
-            if kill:
-                proc.kill()
-            else:
-                proc.stdin.close()
+        try:  # no drawing is under way (we hold the pipe): nothing of the process is left to wait for
+            proc.kill()
         except OSError:
             pass
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        proc.wait()
         for stream in (proc.stdin, proc.stdout):
             try:
                 stream.close()
-            except OSError:
+            except OSError:  # its input's buffer could not be flushed: the process is gone anyway
                 pass
 
 
@@ -229,6 +222,12 @@ def plotting_process(enabled: bool = True) -> Iterator[PlotProcess | None]:
             closing = _OPEN.pop() if last and _current() is not None else None
         if closing is not None:
             closing.close(kill=failed)
+
+
+def plotting_process_open() -> bool:
+    """Whether this process has a plotting process open that runs (:func:`plotting_process`)."""
+    proc = _current()
+    return proc is not None and proc.alive
 
 
 def keep_plotting_process() -> None:

@@ -43,8 +43,8 @@ from cagegs_ns.job.results import DeformResult, Outcome, Plan, SourceResult
 from cagegs_ns.job.select_stage import select, selected_objects, selection_figure
 from cagegs_ns.job.spec import Job, Source
 from cagegs_ns.job.stages import CONSOLE, load_source, plan, resolve_target, write
-from cagegs_ns.plotting_worker import plotting_process
-from cagegs_ns.threads import Background, configure_threads
+from cagegs_ns.plotting_worker import plotting_process, plotting_process_open
+from cagegs_ns.threads import Background, configure_threads, usable_cpus
 
 
 class _StageTimer:
@@ -170,8 +170,9 @@ def _run(
             box = selection.scene.box
 
     # The report figure is drawn in a thread. On a GPU it overlaps the deformation and the write;
-    # on the CPU only the write, as it would take cores from the deformation's intra-op threads.
-    overlap = device.type == "cuda"
+    # on the CPU too where the plotting process draws it on a CPU that the deformation's intra-op
+    # threads leave free, else only the write (it would take cores from those threads).
+    overlap = device.type == "cuda" or (plotting_process_open() and threads < usable_cpus())
     with timer("cage"):
         if target.kind == "manual":
             cages = manual_cage(target)
