@@ -138,7 +138,9 @@ def test_fruit_cameras_are_read_without_nerfstudio(fruit_run):
 def test_fruit_selection_is_the_fruit_on_its_support(fruit, fruit_run):
     """With the run's cameras the default selection is the apple and the banana: a small box at the
     cameras' look-at point, the mattress under them as its support; the room stays out."""
-    selected = find_source_object(fruit, SelectionSpec(num_samples=3000), source_config=fruit_run, source_up="z")
+    selected = find_source_object(
+        fruit, SelectionSpec(num_samples=3000), source_config=fruit_run, source_up="z"
+    )
     assert selected is not None
     rep = selected.report["object"]
     assert rep["method"] == "cameras" and rep["cameras"] == 81
