@@ -16,6 +16,18 @@ SHARED = REPO.parent / "shared"
 ALEXNET = Path("hub") / "checkpoints" / "alexnet-owt-7be5be79.pth"
 
 
+def private_home_env(tmp_path: Path) -> tuple[dict[str, str], Path, Path]:
+    """(environment, home, cache) for a child process whose HOME is an empty folder and whose
+    CAGEGS_CACHE is another one, with no matplotlib or XDG folder chosen: what it writes shows."""
+    home, cache = tmp_path / "home", tmp_path / "cache"
+    home.mkdir()
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME")
+    }
+    env.update(HOME=str(home), CAGEGS_CACHE=str(cache))
+    return env, home, cache
+
+
 def _has_alexnet(home: Path | str | None) -> bool:
     return bool(home) and (Path(home) / ALEXNET).is_file()
 

@@ -9,6 +9,7 @@ from functools import partial
 
 import pytest
 import torch
+from conftest import private_home_env
 
 pytest.importorskip("matplotlib")
 
@@ -114,15 +115,9 @@ def test_blocks_share_one_process_and_an_error_kills_it():
 def test_the_plotting_process_writes_nothing_into_home(tmp_path):
     """The plotting process keeps matplotlib's config and font list in our cache folder, like the job's
     own process, and the job's process then never imports matplotlib."""
-    import os
     import subprocess
 
-    home, cache = tmp_path / "home", tmp_path / "cache"
-    home.mkdir()
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME")
-    }
-    env.update(HOME=str(home), CAGEGS_CACHE=str(cache))
+    env, home, cache = private_home_env(tmp_path)
     code = (
         "import sys, torch\n"
         "from cagegs_ns.cage.report import render_cage_report\n"

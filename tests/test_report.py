@@ -9,6 +9,7 @@ import io
 import numpy as np
 import pytest
 import torch
+from conftest import private_home_env
 
 
 def test_decade_labels_are_plain_text_superscripts():
@@ -153,16 +154,10 @@ def test_report_modules_import_no_matplotlib_and_the_png_shows_points_and_cage()
 def test_drawing_a_report_writes_nothing_into_home(tmp_path):
     """matplotlib keeps its config and font list in our cache folder (CAGEGS_CACHE), not in HOME's
     ~/.config or ~/.cache, when the user has not chosen a folder (MPLCONFIGDIR)."""
-    import os
     import subprocess
     import sys
 
-    home, cache = tmp_path / "home", tmp_path / "cache"
-    home.mkdir()
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME")
-    }
-    env.update(HOME=str(home), CAGEGS_CACHE=str(cache))
+    env, home, cache = private_home_env(tmp_path)
     code = (
         "import torch\n"
         "from cagegs_ns.cage.report import render_cage_report\n"
