@@ -35,6 +35,10 @@ from pathlib import Path
 _HEADER = struct.Struct("<Q")
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
+NICENESS = 10
+"""Added to the plotting process's niceness (POSIX): on a CPU whose cores the job's threads fill, the
+drawing takes the time they leave instead of slowing them."""
+
 # The child's program: the package's folder as a namespace whose top (``__init__``, which imports torch)
 # is not run, and not the current folder first on the import path.
 _BOOT = (
@@ -82,6 +86,10 @@ def serve() -> None:
     """The plotting process's loop: loads matplotlib, then draws each function read from stdin and
     answers ``("png", bytes)`` or ``("error", text)`` on stdout, until stdin closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the job's to handle; it closes us
+    try:  # the job's own threads come first where cores are few; this one draws in what they leave
+        os.nice(NICENESS)
+    except (AttributeError, OSError):
+        pass
     requests, answers = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # a stray print must not corrupt the answers
     try:
