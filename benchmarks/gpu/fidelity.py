@@ -595,18 +595,17 @@ def _reference_rasterize(
     return rgb.float(), (1 - trans_img).float()
 
 
-RASTERIZE_MODE = "classic"
-"""gsplat's rasterize_mode for every splat render: the source run's (``classic``, splatfacto's default,
-or ``antialiased``: Mip-Splatting's 2D filter, which scales each Gaussian's opacity by
-sqrt(det Σ₂ / det(Σ₂ + εI)) so that its footprint may change without brightening or thinning);
-:func:`evaluate` sets it from the run's config."""
-
-
 @torch.no_grad()
 def render_splats(
-    splats: Splats, cameras: CameraSet, background: tuple[float, float, float], device: torch.device
+    splats: Splats,
+    cameras: CameraSet,
+    background: tuple[float, float, float],
+    device: torch.device,
+    mode: str = "classic",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Render Gaussians from every camera as splatfacto does (gsplat, classic mode, full SH degree).
+    """Render Gaussians from every camera as splatfacto does (gsplat, full SH degree) in gsplat's
+    rasterize_mode ``mode``: ``classic`` (splatfacto's default) or ``antialiased`` (Mip-Splatting's 2D
+    filter, which scales each Gaussian's opacity by sqrt(det Σ₂ / det(Σ₂ + εI))).
 
     On CUDA this is gsplat's rasteriser with splatfacto's arguments; elsewhere a plain PyTorch
     version of the same maths.
@@ -629,13 +628,13 @@ def render_splats(
                 means=g.means, quats=quats, scales=scales, opacities=opac, colors=coeffs,
                 viewmats=viewmats[i : i + 1], Ks=ks[i : i + 1], width=cameras.width, height=cameras.height,
                 packed=False, near_plane=0.01, far_plane=1e10, render_mode="RGB", sh_degree=g.sh_degree,
-                sparse_grad=False, absgrad=False, rasterize_mode=RASTERIZE_MODE,
+                sparse_grad=False, absgrad=False, rasterize_mode=mode,
             )  # fmt: skip
             rgb, a = render[0].float().cpu(), alpha[0, ..., 0].float().cpu()
         else:
             rgb, a = _reference_rasterize(
                 g.means, quats, scales, opac, coeffs, viewmats[i], ks[i], cameras.width, cameras.height,
-                antialiased=RASTERIZE_MODE == "antialiased",
+                antialiased=mode == "antialiased",
             )  # fmt: skip
         rgbs.append(torch.clamp(rgb + (1 - a[..., None]) * bg, 0.0, 1.0))
         accs.append(a)
@@ -1117,9 +1116,9 @@ def evaluate(args: argparse.Namespace) -> dict:
 
         mesh = mesh.with_verts(points_to_run_frame(mesh.all_verts(), args.ceiling))
     splats, source = _load_source(args, mesh)
-    global RASTERIZE_MODE
-    RASTERIZE_MODE = args.rasterize_mode or source.get("rasterize_mode") or "classic"
-    source["rasterize_mode"] = RASTERIZE_MODE
+    # gsplat's rasterize_mode of every splat render: the source run's (classic, splatfacto's default,
+    # or antialiased: Mip-Splatting's 2D filter), unless --rasterize-mode says otherwise
+    mode = source["rasterize_mode"] = args.rasterize_mode or source.get("rasterize_mode") or "classic"
     axis, up = _axes_of(mesh)
     cage_s = fit_template_around(splats, torch.from_numpy(mesh.all_verts()), margin=0.1)
     if not args.keep_outside:
@@ -1139,7 +1138,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     cams0 = eval_cameras([mesh], args.test_views, float(meta["fov"]), size)
     center0 = 0.5 * (mesh.bounds()[0] + mesh.bounds()[1])
     gt0 = renderer.render(mesh, cams0)
-    rgb0, acc0 = render_splats(splats, cams0, bg, device)
+    rgb0, acc0 = render_splats(splats, cams0, bg, device, mode)
     ceiling = image_metrics(rgb0, acc0, gt0, bg, lpips)
     print(
         f"[{name}] ceiling: PSNR (object) {ceiling['psnr_object']:.2f} SSIM {ceiling['ssim_object']:.4f}",
@@ -1154,7 +1153,7 @@ def evaluate(args: argparse.Namespace) -> dict:
 
         tcams = to_run_frame(tcams, args.ceiling)
     tgt = renderer.render(mesh, tcams)
-    trgb, tacc = render_splats(splats, tcams, bg, device)
+    trgb, tacc = render_splats(splats, tcams, bg, device, mode)
     ceiling_train = image_metrics(trgb, tacc, tgt, bg, None)
     ceiling_train.pop("psnr_object_per_view")
     del tgt, trgb, tacc
@@ -1203,7 +1202,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                 settings = DeformSettings(**fields)
             dfm, _, stats = deform_splats(src, cage_s.to(device), cage_d.to(device), settings)
             dt = time.perf_counter() - t1
-            rgb, acc = render_splats(dfm, cams, bg, device)
+            rgb, acc = render_splats(dfm, cams, bg, device, mode)
             row = {"method": key, "label": label, "num_gaussians": dfm.num, "deform_seconds": round(dt, 3),
                    "det_nonpositive": stats.get("det_nonpositive"), "num_outside": stats.get("num_outside")}  # fmt: skip
             if num_split is not None:
@@ -1228,7 +1227,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         dist = camera_distance(cams, 0.5 * (mesh_d.bounds()[0] + mesh_d.bounds()[1]))
         camf = eval_cameras([mesh], args.test_views, float(meta["fov"]), size, distance=dist)
         framed = image_metrics(
-            *render_splats(splats, camf, bg, device), renderer.render(mesh, camf), bg, None
+            *render_splats(splats, camf, bg, device, mode), renderer.render(mesh, camf), bg, None
         )
         entry = {
             "description": desc,
