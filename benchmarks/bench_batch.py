@@ -90,6 +90,9 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=3600.0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    order = [s.strip() for s in args.order.split(",") if s.strip()]
+    if not order:
+        raise SystemExit("--order names no side (fresh, warm, ray)")
 
     import yaml
     from _machine import load_average, portable_command
@@ -111,7 +114,7 @@ def main() -> None:
     load_before = load_average()
 
     sides: dict[str, dict] = {}
-    for side in [s.strip() for s in args.order.split(",") if s.strip()]:
+    for side in order:
         if side == "fresh":
             deform = command("ns-cage-deform", "cagegs_ns.cli.deform")
             walls = []
@@ -170,15 +173,14 @@ def main() -> None:
             flush=True,
         )
         # written after every side: a run cut off keeps the sides it measured
-        out = write_result(args, sides, extra, kernel, load_before)
-    result = json.loads(out.read_text())
+        out, result = write_result(args, sides, extra, kernel, load_before)
     if result["speedup_warm_over_fresh"]:
         print(f"warm / fresh: {result['speedup_warm_over_fresh']:.2f}x")
     print(f"wrote {out}")
 
 
-def write_result(args, sides: dict, extra: list[str], kernel: dict, load_before) -> Path:
-    """Write the sides measured so far; returns the result file."""
+def write_result(args, sides: dict, extra: list[str], kernel: dict, load_before) -> tuple[Path, dict]:
+    """Write the sides measured so far; returns the result file and what it holds."""
     import torch
     from _machine import load_average, machine_info, machine_slug, portable_command
 
@@ -207,7 +209,7 @@ def write_result(args, sides: dict, extra: list[str], kernel: dict, load_before)
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    return out
+    return out, result
 
 
 if __name__ == "__main__":
